@@ -1,0 +1,280 @@
+"""The control law of Section 3: Impedance Control of each last-link endpoint (Eqs. 4-6,
+11-12) and PD Control of the base (Eqs. 7-9, 13), with the actuators of Section 3.1.
+
+Notation against MuJoCo: Q is qpos, Q' is qvel; H = J^T M J is the joint-space mass
+matrix; J^T M J' Q' - J^T C is MuJoCo's bias force qfrc_bias (Coriolis and centrifugal,
+no gravity in orbit); J^T F' is qfrc_passive, the plates' spring-dampers. With these,
+Eq. 10 reads H Q'' + qfrc_bias = qfrc_passive + B u + contact.
+
+The desired values are the initial conditions (Section 4). Because the deployed pose is
+baked into the model (Q = 0 at t = 0), every desired position error is measured from the
+initial endpoint pose and every desired velocity is zero.
+
+Everything here is a pure function of arrays; `Gains` is a PyTree, so a batch of gain
+sets can be vmapped and differentiated.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+from mujoco.mjx._src import support as mjx_support
+
+from diffcapture.mjcf import ModelBundle
+from diffcapture.pytree import pytree_dataclass
+from diffcapture.scenario import Scenario
+
+
+@pytree_dataclass
+class ImpedanceGains:
+    """Eq. 4: M_i = diag(m_T, m_T, m_R), D_i = diag(c_T, c_T, c_R), K_i = diag(k_T, k_T, k_R).
+
+    Each field has shape (n_arms,) (one value per arm) or a leading batch axis on top.
+    """
+
+    m_T: jax.Array
+    c_T: jax.Array
+    k_T: jax.Array
+    m_R: jax.Array
+    c_R: jax.Array
+    k_R: jax.Array
+
+
+@pytree_dataclass
+class BasePDGains:
+    """Eq. 8: K_p = diag(K_pT, K_pT, K_pR), K_d = diag(K_dT, K_dT, K_dR) (s^-2, s^-1)."""
+
+    kp_T: jax.Array
+    kp_R: jax.Array
+    kd_T: jax.Array
+    kd_R: jax.Array
+
+
+@pytree_dataclass
+class Gains:
+    """Every gain of the Impedance+PD law: what grid and gradient searches vary."""
+
+    impedance: ImpedanceGains
+    base_pd: BasePDGains
+
+
+IMPEDANCE_FIELDS = ("m_T", "c_T", "k_T", "m_R", "c_R", "k_R")
+BASE_PD_FIELDS = ("kp_T", "kp_R", "kd_T", "kd_R")
+
+
+def make_gains(scenario: Scenario, impedance: dict | None = None,
+               base_pd: dict | None = None, dtype=None) -> Gains:
+    """Gains from the scenario's defaults, with any field overridden.
+
+    An impedance value may be a scalar (both arms) or one value per arm.
+    """
+    dtype = dtype or jnp.result_type(float)
+    n_arms = scenario.arms.n_arms
+    imp = {f: getattr(scenario.impedance, f) for f in IMPEDANCE_FIELDS}
+    imp.update(impedance or {})
+    pd = {f: getattr(scenario.base_pd, f) for f in BASE_PD_FIELDS}
+    pd.update(base_pd or {})
+    return Gains(
+        impedance=ImpedanceGains(**{k: jnp.broadcast_to(jnp.asarray(v, dtype), (n_arms,))
+                                    for k, v in imp.items()}),
+        base_pd=BasePDGains(**{k: jnp.asarray(v, dtype) for k, v in pd.items()}),
+    )
+
+
+def stack_gains(gains: list[Gains]) -> Gains:
+    """A batch (leading axis) from a list of gain sets."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *gains)
+
+
+@pytree_dataclass
+class ControlInputs:
+    """What the controller measures at one instant (arrays for one environment).
+
+    H (nv, nv), bias (nv,) = qfrc_bias, passive (nv,) = qfrc_passive, J_ll (n_arms, 3, nv)
+    the last-link endpoint Jacobians (x, y, angle rows), Jdot_qdot (n_arms, 3) = J'_ll Q',
+    e_ll (n_arms, 3) and edot_ll (n_arms, 3) the endpoint errors, A_el (n_arms, 3),
+    e_B (3,) and edot_B (3,) the base errors, base_angle the base attitude (rad).
+    """
+
+    H: jax.Array
+    bias: jax.Array
+    passive: jax.Array
+    J_ll: jax.Array
+    Jdot_qdot: jax.Array
+    e_ll: jax.Array
+    edot_ll: jax.Array
+    A_el: jax.Array
+    e_B: jax.Array
+    edot_B: jax.Array
+    base_angle: jax.Array
+
+
+def last_link_endpoint(bundle: ModelBundle, d: mjx.Data):
+    """X_ll of each arm (n_arms, 3): endpoint x, y and the last link's angle (Eq. 5).
+
+    The angle is the base attitude plus the arm's joint angles plus the deployed angle,
+    exact for a planar chain and free of any +-pi wrap.
+    """
+    lay = bundle.layout
+    xy = d.site_xpos[lay.endpoint_sites, :2]
+    angle = (d.qpos[lay.base_dofs[2]] + d.qpos[lay.arm_dofs].sum(-1)
+             + jnp.asarray(lay.deployed_last_link_angle, d.qpos.dtype))
+    return jnp.concatenate([xy, angle[:, None]], axis=-1)
+
+
+def endpoint_jacobians(bundle: ModelBundle, d: mjx.Data):
+    """J_ll (n_arms, 3, nv) and J'_ll Q' (n_arms, 3) from MJX's kinematics.
+
+    J'_ll Q' uses MJX's analytic Jacobian derivative (from cdof_dot, computed in
+    com_vel), i.e. the endpoint acceleration at Q'' = 0; the tests check it against a
+    JVP of the endpoint velocity through MJX kinematics.
+    """
+    m, lay = bundle.mjx_model, bundle.layout
+    Js, Jdqs = [], []
+    for k in range(bundle.scenario.arms.n_arms):
+        site, body = int(lay.endpoint_sites[k]), int(lay.last_link_bodies[k])
+        point = d.site_xpos[site]
+        jacp, jacr = mjx.jac(m, d, point, body)
+        jacp_dot, jacr_dot = mjx_support.jac_dot(m, d, point, body)
+        J = jnp.stack([jacp[:, 0], jacp[:, 1], jacr[:, 2]])
+        Jd = jnp.stack([jacp_dot[:, 0], jacp_dot[:, 1], jacr_dot[:, 2]])
+        Js.append(J)
+        Jdqs.append(Jd @ d.qvel)
+    return jnp.stack(Js), jnp.stack(Jdqs)
+
+
+def control_inputs(bundle: ModelBundle, d: mjx.Data) -> ControlInputs:
+    """Reads ControlInputs from MJX data after fwd_position and fwd_velocity.
+
+    A_el: the plate's spring-damper pushes the last link along its own axis with the
+    force -qfrc_passive[plate] (= k s + c s'), through the endpoint, so its moment is zero;
+    Eq. 5 has -A_el on its right-hand side, so A_el = qfrc_passive[plate] * axis.
+    """
+    lay = bundle.layout
+    m = bundle.mjx_model
+    H = mjx.full_m(m, d)
+    J, Jdq = endpoint_jacobians(bundle, d)
+    X = last_link_endpoint(bundle, d)
+    X0 = jnp.concatenate([jnp.asarray(lay.endpoint_initial_xy, d.qpos.dtype),
+                          jnp.asarray(lay.deployed_last_link_angle, d.qpos.dtype)[:, None]], -1)
+    axis = d.xmat[lay.last_link_bodies][:, :2, 0]
+    spring_push = d.qfrc_passive[lay.plate_dofs]  # generalized force on the plate slide
+    A_el = jnp.concatenate([spring_push[:, None] * axis, jnp.zeros_like(spring_push)[:, None]], -1)
+    return ControlInputs(
+        H=H, bias=d.qfrc_bias, passive=d.qfrc_passive, J_ll=J, Jdot_qdot=Jdq,
+        e_ll=X - X0, edot_ll=J @ d.qvel, A_el=A_el,
+        e_B=d.qpos[lay.base_dofs], edot_B=d.qvel[lay.base_dofs],
+        base_angle=d.qpos[lay.base_dofs[2]],
+    )
+
+
+def damped_pinv(A: jax.Array, damping: float) -> jax.Array:
+    """A^+ = A^T (A A^T + lambda^2 I)^-1 for a wide A (rows <= columns).
+
+    With lambda > 0 it stays bounded (by 1 / (2 lambda)) at singular configurations and
+    is differentiable everywhere; at regular ones it differs from the Moore-Penrose
+    inverse by O(lambda^2 / sigma_min^2).
+    """
+    gram = A @ A.T + (damping**2) * jnp.eye(A.shape[0], dtype=A.dtype)
+    return jnp.linalg.solve(gram, A).T
+
+
+def _diag3(t: jax.Array, r: jax.Array) -> jax.Array:
+    return jnp.stack([t, t, r])
+
+
+def impedance_qacc(gains: ImpedanceGains, u: ControlInputs, arm: int, damping: float):
+    """Eq. 6: Q''_k = -(M_i J_ll)^+ [M_i J'_ll Q' + D_i (J_ll Q' - X'_des)
+    + K_i (X_ll - X_ll,des) + A_el], X'_des = 0. Returns Q''_k (nv,)."""
+    Mi = _diag3(gains.m_T[arm], gains.m_R[arm])
+    Di = _diag3(gains.c_T[arm], gains.c_R[arm])
+    Ki = _diag3(gains.k_T[arm], gains.k_R[arm])
+    A = Mi[:, None] * u.J_ll[arm]
+    rhs = Mi * u.Jdot_qdot[arm] + Di * u.edot_ll[arm] + Ki * u.e_ll[arm] + u.A_el[arm]
+    return -damped_pinv(A, damping) @ rhs
+
+
+def impedance_endpoint_acceleration(gains: ImpedanceGains, u: ControlInputs, arm: int):
+    """Eq. 5 solved for the endpoint acceleration: X''_ll = -M_i^-1 (D_i e' + K_i e + A_el)."""
+    Mi = _diag3(gains.m_T[arm], gains.m_R[arm])
+    Di = _diag3(gains.c_T[arm], gains.c_R[arm])
+    Ki = _diag3(gains.k_T[arm], gains.k_R[arm])
+    return -(Di * u.edot_ll[arm] + Ki * u.e_ll[arm] + u.A_el[arm]) / Mi
+
+
+def base_pd_qacc(gains: BasePDGains, u: ControlInputs, layout) -> jax.Array:
+    """Eq. 9: Q'' = -J_B^+ [K_p (X_B - X_B,des) + K_d (X'_B - X'_B,des)].
+
+    X_B = (x_B, y_B, theta_B) are Q's base coordinates, so J_B selects them and J_B^+ is
+    its transpose.
+    """
+    Kp = _diag3(gains.kp_T, gains.kp_R)
+    Kd = _diag3(gains.kd_T, gains.kd_R)
+    qacc_base = -(Kp * u.e_B + Kd * u.edot_B)
+    return jnp.zeros(u.H.shape[0], u.H.dtype).at[layout.base_dofs].set(qacc_base)
+
+
+def base_body_frame(base_angle: jax.Array, generalized: jax.Array) -> jax.Array:
+    """B_3^+ of Section 3.1: world-frame base generalized forces -> body-frame actuator
+    forces (u_Tx, u_Ty) and torque u_Rz. B_3 = diag(R(theta), 1) is orthonormal, so
+    B_3^+ = B_3^T."""
+    c, s = jnp.cos(base_angle), jnp.sin(base_angle)
+    fx, fy, tz = generalized
+    return jnp.stack([c * fx + s * fy, -s * fx + c * fy, tz])
+
+
+def paper_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
+    """Eqs. 11-13 as the paper writes them: u_k = B_k^+ {H Q''_k + bias - F'}.
+
+    Returns ctrl in actuator order: base (u_Tx, u_Ty, u_Rz), then each arm's joint
+    torques. Eq. 13 prints a minus before the bias bracket; derived from Eq. 10 (as for
+    Eqs. 11-12) it is a plus, which is what is implemented here.
+    """
+    lay = bundle.layout
+    damping = bundle.scenario.controller.pinv_damping
+    bias = u.bias - u.passive
+    parts = []
+    g_base = u.H @ base_pd_qacc(gains.base_pd, u, lay) + bias
+    parts.append(base_body_frame(u.base_angle, g_base[lay.base_dofs]))
+    for k in range(bundle.scenario.arms.n_arms):
+        g_arm = u.H @ impedance_qacc(gains.impedance, u, k, damping) + bias
+        parts.append(g_arm[lay.arm_dofs[k]])
+    return jnp.concatenate(parts)
+
+
+def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
+    """Arm torques that make Eq. 5 hold through the full coupled dynamics.
+
+    With the base actions of Eq. 13 kept as they are, both arms' torques tau solve
+        J_ll H^-1 (B_arms tau + B_3 u_3 - bias + F') + J'_ll Q' = X''_des   (all arms)
+    where X''_des is Eq. 5 solved for the endpoint acceleration: the generalized-Jacobian
+    idea of Umetani and Yoshida, which accounts for the base's reaction. Contact forces
+    are not measured, as in the paper's law.
+    """
+    lay = bundle.layout
+    damping = bundle.scenario.controller.pinv_damping
+    n_arms = bundle.scenario.arms.n_arms
+    bias = u.bias - u.passive
+    g_base = u.H @ base_pd_qacc(gains.base_pd, u, lay) + bias
+    nv = u.H.shape[0]
+    base_force = jnp.zeros(nv, u.H.dtype).at[lay.base_dofs].set(g_base[lay.base_dofs])
+    arm_dofs = lay.arm_dofs.reshape(-1)
+    J_all = u.J_ll.reshape(n_arms * 3, nv)
+    # H^-1 applied to the arm selection matrix and to the known forces, in one solve.
+    rhs = jnp.concatenate([jnp.eye(nv, dtype=u.H.dtype)[:, arm_dofs],
+                           (base_force - bias)[:, None]], axis=1)
+    sol = jnp.linalg.solve(u.H, rhs)
+    A = J_all @ sol[:, :-1]
+    xdd_des = jnp.concatenate([impedance_endpoint_acceleration(gains.impedance, u, k)
+                               for k in range(n_arms)])
+    b = xdd_des - u.Jdot_qdot.reshape(-1) - J_all @ sol[:, -1]
+    tau = damped_pinv(A, damping) @ b
+    return jnp.concatenate([base_body_frame(u.base_angle, g_base[lay.base_dofs]), tau])
+
+
+def controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
+    """ctrl for the configured variant (Controller.variant)."""
+    if bundle.scenario.controller.variant == "reaction_aware":
+        return reaction_aware_controls(gains, u, bundle)
+    return paper_controls(gains, u, bundle)

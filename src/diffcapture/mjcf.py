@@ -1,0 +1,252 @@
+"""Scenario -> MJCF text -> MuJoCo model -> MJX model, with the index layout of Q.
+
+The system is planar inside MuJoCo's 3D world: the base and the target each move on a
+slide x, a slide y and a hinge z; every arm joint is a hinge z; each contact plate rides
+on a slide along its arm's last link with the real spring-damper of Fig. 3 as the slide's
+stiffness and damping. Q therefore has the paper's 8 + n_l1 + n_l2 coordinates, ordered
+base (x, y, theta), arm 1 joints, plate 1, arm 2 joints, plate 2, target (x, y, theta).
+
+The deployed configuration is baked into the body frames, so Q = 0 is the initial state of
+Section 4 (SMS at rest, centres of mass on the x axis, plates `initial_gap` from the
+target); the desired values of Eqs. 5 and 7 are then all zero.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from diffcapture.scenario import Scenario
+
+
+
+def _planar_inertia(izz: float) -> str:
+    """diaginertia for a body that only turns about z: the out-of-plane values never act,
+    so they are set equal to izz, which always satisfies MuJoCo's triangle inequality."""
+    return _f(izz, izz, izz)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each part of the system sits in Q, in the bodies and in ctrl (numpy ints)."""
+
+    base_dofs: np.ndarray  # (3,) x, y, theta
+    arm_dofs: np.ndarray  # (n_arms, n_links)
+    plate_dofs: np.ndarray  # (n_arms,)
+    target_dofs: np.ndarray  # (3,)
+    last_link_bodies: np.ndarray  # (n_arms,)
+    plate_bodies: np.ndarray  # (n_arms,)
+    plate_geoms: np.ndarray  # (n_arms,)
+    target_body: int
+    target_geom: int
+    base_body: int
+    endpoint_sites: np.ndarray  # (n_arms,) last-link endpoints
+    deployed_last_link_angle: np.ndarray  # (n_arms,) rad, from the base x axis
+    endpoint_initial_xy: np.ndarray  # (n_arms, 2) world position of the endpoints at t = 0
+    base_actuators: np.ndarray  # (3,) body-frame force x, force y, torque z
+    joint_actuators: np.ndarray  # (n_arms, n_links)
+
+
+@dataclass(frozen=True)
+class ModelBundle:
+    """One compiled model in its three forms, and the layout that the control law reads."""
+
+    scenario: Scenario
+    xml: str
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
+    layout: Layout
+
+    @property
+    def nv(self) -> int:
+        return int(self.mj_model.nv)
+
+
+def _f(*values: float) -> str:
+    return " ".join(f"{v:.10g}" for v in values)
+
+
+def deployed_geometry(s: Scenario) -> dict[str, np.ndarray]:
+    """Plane geometry of the deployed arms in the base frame at t = 0.
+
+    Returns the endpoint of each last link, its angle, and the x of the plates' front
+    faces, which places the target.
+    """
+    endpoints, angles, fronts = [], [], []
+    for (mx, my), rel in zip(s.arms.mount_points, s.arms.joint_angles_deg):
+        x, y, phi = mx, my, 0.0
+        for link, a in zip(s.arms.links, rel):
+            phi += math.radians(a)
+            x += link.length * math.cos(phi)
+            y += link.length * math.sin(phi)
+        endpoints.append((x, y))
+        angles.append(phi)
+        reach = s.spring.rest_length + s.plate.plate_thickness / 2
+        half_h = s.plate.height / 2
+        # The front face's two corners; the one furthest along +x faces the target.
+        cx, cy = x + reach * math.cos(phi), y + reach * math.sin(phi)
+        fronts.append(max(cx + sgn * half_h * -math.sin(phi) for sgn in (-1, 1)))
+    return {"endpoints": np.array(endpoints), "last_link_angles": np.array(angles),
+            "plate_front_x": np.array(fronts)}
+
+
+def target_initial_position(s: Scenario) -> tuple[float, float]:
+    """Target centre at t = 0: on the x axis, its -x face `initial_gap` from the plates."""
+    front = float(deployed_geometry(s)["plate_front_x"].max())
+    return front + s.target.initial_gap + s.target.target_side / 2, 0.0
+
+
+def _arm_xml(s: Scenario, k: int) -> str:
+    """Nested bodies of arm k (1-based names), last link carrying plate and endpoint site."""
+    mx, my = s.arms.mount_points[k]
+    links = s.arms.links
+    angles = s.arms.joint_angles_deg[k]
+    thickness, height = s.plate.plate_thickness, s.plate.height
+    n = k + 1
+    plate = f"""
+<body name="arm{n}_plate" pos="{_f(links[-1].length + s.spring.rest_length, 0, 0)}">
+  <joint name="arm{n}_plate_slide" type="slide" axis="1 0 0"
+         stiffness="{_f(s.spring.stiffness)}" damping="{_f(s.spring.damping)}" springref="0"/>
+  <inertial pos="0 0 0" mass="{_f(s.plate.mass)}"
+            diaginertia="{_planar_inertia(s.plate.inertia)}"/>
+  <geom name="arm{n}_plate_geom" type="box" size="{_f(thickness / 2, height / 2, height / 2)}"
+        rgba="0.9 0.6 0.1 1"/>
+</body>"""
+    inner = plate
+    for j in reversed(range(len(links))):
+        link = links[j]
+        pos = (mx, my, 0.0) if j == 0 else (links[j - 1].length, 0.0, 0.0)
+        site = ""
+        if j == len(links) - 1:
+            site = f'<site name="arm{n}_endpoint" pos="{_f(link.length, 0, 0)}" size="0.03"/>'
+        inner = f"""
+<body name="arm{n}_link{j + 1}" pos="{_f(*pos)}" euler="{_f(0, 0, math.radians(angles[j]))}">
+  <joint name="arm{n}_joint{j + 1}" type="hinge" axis="0 0 1"/>
+  <inertial pos="{_f(link.com_distance, 0, 0)}" mass="{_f(link.mass)}"
+            diaginertia="{_planar_inertia(link.inertia_about_com)}"/>
+  <geom type="capsule" fromto="{_f(0, 0, 0, link.length, 0, 0)}" size="0.04"
+        rgba="0.3 0.5 0.8 1"/>
+  {site}{inner}
+</body>"""
+    return inner
+
+
+def scenario_to_mjcf(s: Scenario) -> str:
+    """MJCF text of the scenario: plain MuJoCo can load, simulate and view it."""
+    tx, ty = target_initial_position(s)
+    half_base = s.base.size / 2
+    half_target = s.target.target_side / 2
+    ib, it = s.base.inertia, s.target.inertia
+    mjx_contact = s.contact.law == "mjx"
+    flags = "" if mjx_contact else '<flag contact="disable"/>'
+    arms = "".join(_arm_xml(s, k) for k in range(s.arms.n_arms))
+    pairs = ""
+    if mjx_contact:
+        c = s.contact
+        pairs = "<contact>" + "".join(
+            f'<pair geom1="arm{k + 1}_plate_geom" geom2="target_geom" condim="3" '
+            f'friction="{_f(c.friction, c.friction, 0.005, 0.0001, 0.0001)}" '
+            f'solref="{_f(*c.solref)}" solimp="{_f(*c.solimp)}"/>'
+            for k in range(s.arms.n_arms)) + "</contact>"
+    motors = ['<motor name="base_force_x" site="base_com" gear="1 0 0 0 0 0"/>',
+              '<motor name="base_force_y" site="base_com" gear="0 1 0 0 0 0"/>',
+              '<motor name="base_torque_z" site="base_com" gear="0 0 0 0 0 1"/>']
+    for k in range(s.arms.n_arms):
+        for j in range(s.arms.n_links):
+            motors.append(f'<motor name="arm{k + 1}_joint{j + 1}_torque" '
+                          f'joint="arm{k + 1}_joint{j + 1}"/>')
+    ls = max(s.contact.solver_iterations, 1)
+    return f"""<mujoco model="diffcapture two-arm space manipulator and target">
+  <!-- Written by diffcapture from a scenario; planar motion in the x-y plane. -->
+  <compiler angle="radian" inertiafromgeom="false"/>
+  <option timestep="{_f(s.simulation.dt)}" gravity="0 0 0" integrator="Euler"
+          iterations="{s.contact.solver_iterations}" ls_iterations="{ls}">
+    {flags}
+  </option>
+  <default><geom contype="0" conaffinity="0"/></default>
+  <worldbody>
+    <light pos="0 0 10" dir="0 0 -1"/>
+    <body name="base" pos="0 0 0">
+      <joint name="base_x" type="slide" axis="1 0 0"/>
+      <joint name="base_y" type="slide" axis="0 1 0"/>
+      <joint name="base_theta" type="hinge" axis="0 0 1"/>
+      <inertial pos="0 0 0" mass="{_f(s.base.mass)}" diaginertia="{_planar_inertia(ib)}"/>
+      <geom name="base_geom" type="box" size="{_f(half_base, half_base, half_base)}"
+            rgba="0.7 0.7 0.7 1"/>
+      <site name="base_com" pos="0 0 0" size="0.05"/>
+      {arms}
+    </body>
+    <body name="target" pos="{_f(tx, ty, 0)}">
+      <joint name="target_x" type="slide" axis="1 0 0"/>
+      <joint name="target_y" type="slide" axis="0 1 0"/>
+      <joint name="target_theta" type="hinge" axis="0 0 1"/>
+      <inertial pos="0 0 0" mass="{_f(s.target.mass)}" diaginertia="{_planar_inertia(it)}"/>
+      <geom name="target_geom" type="box" size="{_f(half_target, half_target, half_base)}"
+            rgba="0.8 0.3 0.3 0.6"/>
+    </body>
+  </worldbody>
+  {pairs}
+  <actuator>
+    {chr(10).join('    ' + m for m in motors)}
+  </actuator>
+</mujoco>
+"""
+
+
+def _layout(s: Scenario, m: mujoco.MjModel) -> Layout:
+    def dof(name):
+        return int(m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)])
+
+    def oid(kind, name):
+        i = mujoco.mj_name2id(m, kind, name)
+        if i < 0:
+            raise KeyError(name)
+        return i
+
+    B, G, S, A = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_GEOM,
+                  mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_ACTUATOR)
+    arms = range(1, s.arms.n_arms + 1)
+    links = range(1, s.arms.n_links + 1)
+    data = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, data)
+    sites = np.array([oid(S, f"arm{k}_endpoint") for k in arms])
+    return Layout(
+        base_dofs=np.array([dof("base_x"), dof("base_y"), dof("base_theta")]),
+        arm_dofs=np.array([[dof(f"arm{k}_joint{j}") for j in links] for k in arms]),
+        plate_dofs=np.array([dof(f"arm{k}_plate_slide") for k in arms]),
+        target_dofs=np.array([dof("target_x"), dof("target_y"), dof("target_theta")]),
+        last_link_bodies=np.array([oid(B, f"arm{k}_link{s.arms.n_links}") for k in arms]),
+        plate_bodies=np.array([oid(B, f"arm{k}_plate") for k in arms]),
+        plate_geoms=np.array([oid(G, f"arm{k}_plate_geom") for k in arms]),
+        target_body=oid(B, "target"),
+        target_geom=oid(G, "target_geom"),
+        base_body=oid(B, "base"),
+        endpoint_sites=sites,
+        deployed_last_link_angle=deployed_geometry(s)["last_link_angles"],
+        endpoint_initial_xy=data.site_xpos[sites, :2].copy(),
+        base_actuators=np.array([oid(A, "base_force_x"), oid(A, "base_force_y"),
+                                 oid(A, "base_torque_z")]),
+        joint_actuators=np.array([[oid(A, f"arm{k}_joint{j}_torque") for j in links]
+                                  for k in arms]),
+    )
+
+
+def build_model(s: Scenario) -> ModelBundle:
+    """Compiles the scenario for C MuJoCo and MJX."""
+    xml = scenario_to_mjcf(s)
+    mj_model = mujoco.MjModel.from_xml_string(xml)
+    layout = _layout(s, mj_model)
+    return ModelBundle(scenario=s, xml=xml, mj_model=mj_model,
+                       mjx_model=mjx.put_model(mj_model), layout=layout)
+
+
+def export_mjcf(s: Scenario, path: str) -> None:
+    """Writes the model as MJCF text (checked to load in plain MuJoCo first)."""
+    xml = scenario_to_mjcf(s)
+    mujoco.MjModel.from_xml_string(xml)
+    with open(path, "w") as fh:
+        fh.write(xml)

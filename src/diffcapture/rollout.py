@@ -1,0 +1,413 @@
+"""Time and batch: one physics step, scans in chunks, vmap over a batch, running metrics.
+
+A rollout advances a batch of environments, each with its own gains and target initial
+state, for the scenario's duration. Time is `lax.scan` over steps inside a jitted chunk;
+the host loops over chunks (bounded memory, progress between chunks). Every quantity that
+Section 4.1 and Eq. 16 need is accumulated inside the scan (`Accumulators`), so a large
+batch never stores trajectories; decimated signal logs are kept only when asked.
+
+Divergence guard: an environment whose state turns non-finite or leaves a physical bound
+is frozen at its last finite state and flagged, so it cannot poison anything else.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from diffcapture import contact as contact_law
+from diffcapture.control import Gains, control_inputs, controls
+from diffcapture.mjcf import ModelBundle
+from diffcapture.pytree import pytree_dataclass
+from diffcapture.scenario import Scenario
+
+# Names of the per-step signals, in the order of the signal vector.
+SIGNALS = (
+    "contact_force_arm1",  # |F_c| on plate 1 (N)
+    "contact_force_arm2",  # |F_c| on plate 2 (N)
+    "gap_arm1",  # plate 1 - target signed distance (m), < 0 in contact
+    "gap_arm2",
+    "base_displacement",  # |(e_Tx, e_Ty)| of the base centre of mass (m)
+    "base_attitude",  # |e_Rz| (rad)
+    "target_speed",  # |v_t| (m/s)
+    "target_rate",  # |omega_t| (rad/s)
+    "u_T_x",  # |base force along body x| (N)
+    "u_T_y",  # |base force along body y| (N)
+    "u_R",  # |base torque| (N m)
+    "u_J",  # sum over all arm joints of |joint torque| (N m)
+)
+SIGNAL_INDEX = {name: i for i, name in enumerate(SIGNALS)}
+
+# Beyond these, an environment has left physics (a 60 s capture moves metres, not km).
+DIVERGENCE_SPEED = 1.0e3  # m/s or rad/s on any coordinate
+DIVERGENCE_POSITION = 1.0e3  # m or rad on any coordinate
+
+
+@pytree_dataclass
+class TargetInitialState:
+    """The target's initial velocity, SI: vx, vy (m/s), rate (rad/s); any batch shape."""
+
+    vx: jax.Array
+    vy: jax.Array
+    rate: jax.Array
+
+    @staticmethod
+    def from_scenario(s: Scenario, dtype=None) -> "TargetInitialState":
+        dtype = dtype or jnp.result_type(float)
+        tm = s.target_motion
+        return TargetInitialState(vx=jnp.asarray(tm.vx_cm_s / 100, dtype),
+                                  vy=jnp.asarray(tm.vy_cm_s / 100, dtype),
+                                  rate=jnp.asarray(math.radians(tm.rate_deg_s), dtype))
+
+    @staticmethod
+    def from_speed_rate(speed_cm_s, rate_deg_s, direction_deg=180.0, dtype=None):
+        """Speed and rate as Table 3 gives them; direction 180 deg = towards the SMS."""
+        dtype = dtype or jnp.result_type(float)
+        speed = jnp.asarray(speed_cm_s, dtype) / 100
+        ang = jnp.deg2rad(jnp.asarray(direction_deg, dtype))
+        return TargetInitialState(vx=speed * jnp.cos(ang), vy=speed * jnp.sin(ang),
+                                  rate=jnp.deg2rad(jnp.asarray(rate_deg_s, dtype)))
+
+
+@pytree_dataclass
+class SimState:
+    """What carries from one step to the next (Q = 0 is the initial pose)."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    ctrl: jax.Array  # held between controller updates
+    step: jax.Array  # int32 step index
+    diverged: jax.Array  # bool, frozen since `diverged_at`
+    diverged_at: jax.Array  # s, or -1
+
+
+@pytree_dataclass
+class Accumulators:
+    """Running metrics over the manoeuvre, one row per signal of SIGNALS.
+
+    peak (K,) the maximum; integral (K,) the time integral (mean = integral / duration);
+    last_exceed (K,) the last time the signal was above its threshold (-1: never);
+    excess (K,) the time integral of max(signal - threshold, 0)^2 / threshold^2, a smooth
+    measure of violation; final (K,) the last value; first_contact, last_contact (n_arms,)
+    the first and last instant with a non-zero contact force (-1: never).
+    """
+
+    peak: jax.Array
+    integral: jax.Array
+    last_exceed: jax.Array
+    excess: jax.Array
+    final: jax.Array
+    first_contact: jax.Array
+    last_contact: jax.Array
+
+
+def initial_state(bundle: ModelBundle, ic: TargetInitialState, dtype) -> SimState:
+    nv = bundle.nv
+    lay = bundle.layout
+    qvel = jnp.zeros(nv, dtype)
+    qvel = qvel.at[lay.target_dofs].set(jnp.stack([ic.vx, ic.vy, ic.rate]).astype(dtype))
+    return SimState(qpos=jnp.zeros(bundle.mj_model.nq, dtype), qvel=qvel,
+                    ctrl=jnp.zeros(bundle.mj_model.nu, dtype), step=jnp.zeros((), jnp.int32),
+                    diverged=jnp.zeros((), bool), diverged_at=jnp.asarray(-1.0, dtype))
+
+
+def initial_accumulators(n_arms: int, dtype) -> Accumulators:
+    k = len(SIGNALS)
+    return Accumulators(peak=jnp.full(k, -jnp.inf, dtype), integral=jnp.zeros(k, dtype),
+                        last_exceed=jnp.full(k, -1.0, dtype), excess=jnp.zeros(k, dtype),
+                        final=jnp.zeros(k, dtype), first_contact=jnp.full(n_arms, -1.0, dtype),
+                        last_contact=jnp.full(n_arms, -1.0, dtype))
+
+
+def signal_thresholds(s: Scenario, dtype=None) -> jax.Array:
+    """Per-signal threshold for last_exceed / excess (Section 4.1); inf where none."""
+    r = s.requirements
+    inf = math.inf
+    values = [r.max_contact_force, r.max_contact_force, r.distance_tolerance,
+              r.distance_tolerance, r.max_base_displacement,
+              math.radians(r.max_base_attitude_deg), r.max_target_speed_cm_s / 100,
+              math.radians(r.max_target_rate_deg_s), inf, inf, inf, inf]
+    return jnp.asarray(values, dtype or jnp.result_type(float))
+
+
+def _data_at(bundle: ModelBundle, template: mjx.Data, state: SimState) -> mjx.Data:
+    """Position and velocity stages of MJX forward dynamics at the state."""
+    m = bundle.mjx_model
+    d = template.replace(qpos=state.qpos, qvel=state.qvel)
+    d = mjx.fwd_position(m, d)
+    return mjx.fwd_velocity(m, d)
+
+
+def _finish_step(bundle: ModelBundle, d: mjx.Data, ctrl, xfrc) -> mjx.Data:
+    """Actuation, acceleration (and MJX's constraint solver when it has contacts), Euler."""
+    m = bundle.mjx_model
+    d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
+    d = mjx.fwd_actuation(m, d)
+    d = mjx.fwd_acceleration(m, d)
+    if d._impl.efc_J.size == 0:
+        d = d.replace(qacc=d.qacc_smooth)
+    else:
+        d = mjx.solve(m, d)
+    return mjx.euler(m, d)
+
+
+def _contact(bundle: ModelBundle, d: mjx.Data):
+    """Contact wrenches, forces on each plate and gaps for the configured law."""
+    if bundle.scenario.contact.law == "penalty":
+        return contact_law.penalty_contact(bundle, d)
+    gaps = contact_law.plate_target_gaps(bundle, d)
+    return jnp.zeros_like(d.xfrc_applied), None, gaps
+
+
+def _signals(bundle: ModelBundle, d: mjx.Data, plate_forces, gaps, ctrl) -> jax.Array:
+    lay = bundle.layout
+    n = bundle.scenario.arms.n_arms
+    base = d.qpos[lay.base_dofs]
+    tvel = d.qvel[lay.target_dofs]
+    forces = contact_law.safe_norm(plate_forces)
+    return jnp.concatenate([
+        forces, gaps,
+        jnp.stack([contact_law.safe_norm(base[:2]), jnp.abs(base[2]),
+                   contact_law.safe_norm(tvel[:2]), jnp.abs(tvel[2])]),
+        jnp.abs(ctrl[:3]), jnp.abs(ctrl[3:3 + n * bundle.scenario.arms.n_links]).sum()[None],
+    ])
+
+
+def _accumulate(acc: Accumulators, sig, t, dt, thresholds, active) -> Accumulators:
+    finite_thr = jnp.isfinite(thresholds)
+    safe_thr = jnp.where(finite_thr, thresholds, 1.0)
+    over = sig > thresholds
+    excess = jnp.where(finite_thr, jnp.maximum(sig - safe_thr, 0.0) / safe_thr, 0.0) ** 2
+    n = acc.first_contact.shape[0]
+    touching = sig[:n] > 0
+    new = Accumulators(
+        peak=jnp.maximum(acc.peak, sig),
+        integral=acc.integral + sig * dt,
+        last_exceed=jnp.where(over, t, acc.last_exceed),
+        excess=acc.excess + excess * dt,
+        final=sig,
+        first_contact=jnp.where(touching & (acc.first_contact < 0), t, acc.first_contact),
+        last_contact=jnp.where(touching, t, acc.last_contact),
+    )
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, acc)
+
+
+def physics_step(bundle, template, gains: Gains, state: SimState, update_control: bool):
+    """One step of the closed loop: contact forces, (controller), dynamics, integration.
+
+    Returns the new state and this instant's signal vector. When `update_control` is
+    False the previous ctrl is held (zero-order hold between controller updates).
+    """
+    d = _data_at(bundle, template, state)
+    xfrc, plate_forces, gaps = _contact(bundle, d)
+    ctrl = controls(gains, control_inputs(bundle, d), bundle) if update_control else state.ctrl
+    d = _finish_step(bundle, d, ctrl, xfrc)
+    if plate_forces is None:
+        plate_forces = contact_law.mjx_contact_plate_forces(bundle, d)
+    sig = _signals(bundle, d.replace(qpos=state.qpos, qvel=state.qvel), plate_forces, gaps,
+                   ctrl)
+    bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
+            & (jnp.max(jnp.abs(d.qvel)) < DIVERGENCE_SPEED)
+            & (jnp.max(jnp.abs(d.qpos)) < DIVERGENCE_POSITION)
+            & jnp.all(jnp.isfinite(ctrl)))
+    keep = state.diverged | bad
+    dt = bundle.scenario.simulation.dt
+    t = state.step.astype(state.qpos.dtype) * dt
+    new = SimState(
+        qpos=jnp.where(keep, state.qpos, d.qpos), qvel=jnp.where(keep, state.qvel, d.qvel),
+        ctrl=jnp.where(keep, state.ctrl, ctrl), step=state.step + 1, diverged=keep,
+        diverged_at=jnp.where(bad & ~state.diverged, t, state.diverged_at))
+    sig = jnp.where(jnp.isfinite(sig), sig, jnp.inf)
+    return new, sig
+
+
+def make_template(bundle: ModelBundle, dtype) -> mjx.Data:
+    d = mjx.make_data(bundle.mjx_model)
+    return jax.tree_util.tree_map(
+        lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, d)
+
+
+def chunk_body(bundle: ModelBundle, n_steps_chunk: int, log_every: int | None):
+    """The per-environment chunk: `n_steps_chunk` steps from (state, acc).
+
+    Returns f(gains, state, acc, template, thresholds, total_steps) -> (state, acc, log),
+    with log a dict of decimated signals when `log_every` is set, else None.
+    """
+    period = bundle.scenario.controller.period_steps
+    dt = bundle.scenario.simulation.dt
+    if n_steps_chunk % period:
+        raise ValueError(f"chunk of {n_steps_chunk} steps is not a multiple of "
+                         f"controller.period_steps = {period}")
+    if log_every is not None and n_steps_chunk % log_every:
+        raise ValueError(f"chunk of {n_steps_chunk} steps is not a multiple of "
+                         f"log_every = {log_every}")
+
+    def one_period(gains, carry, template, thresholds, total_steps):
+        state, acc = carry
+        for j in range(period):
+            t = state.step.astype(state.qpos.dtype) * dt
+            active = state.step < total_steps
+            new, sig = physics_step(bundle, template, gains, state, update_control=(j == 0))
+            acc = _accumulate(acc, sig, t, dt, thresholds, active)
+            state = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, state)
+            state = state.replace(step=new.step)
+        return (state, acc), sig
+
+    def run(gains, state, acc, template, thresholds, total_steps):
+        def periods(carry, _):
+            return one_period(gains, carry, template, thresholds, total_steps)
+
+        if log_every is None:
+            (state, acc), _ = jax.lax.scan(periods, (state, acc), None,
+                                           length=n_steps_chunk // period)
+            return state, acc, None
+
+        per_sample = max(log_every // period, 1)
+
+        def sample(carry, _):
+            carry, sigs = jax.lax.scan(periods, carry, None, length=per_sample)
+            st = carry[0]
+            return carry, {"signals": sigs[-1], "qpos": st.qpos, "ctrl": st.ctrl,
+                           "time": st.step.astype(st.qpos.dtype) * dt}
+
+        (state, acc), log = jax.lax.scan(sample, (state, acc), None,
+                                         length=n_steps_chunk // (per_sample * period))
+        return state, acc, log
+
+    return run
+
+
+@dataclass
+class RolloutResult:
+    """Host-side results of a batched rollout (numpy arrays, leading batch axis)."""
+
+    accumulators: dict[str, np.ndarray]
+    diverged: np.ndarray
+    diverged_at: np.ndarray
+    final_qpos: np.ndarray
+    final_qvel: np.ndarray
+    duration: float
+    log: dict[str, np.ndarray] | None = None
+
+    def signal(self, stat: str, name: str) -> np.ndarray:
+        """One accumulated statistic of one signal, e.g. signal('peak', 'target_speed')."""
+        return self.accumulators[stat][..., SIGNAL_INDEX[name]]
+
+    def mean(self, name: str) -> np.ndarray:
+        return self.signal("integral", name) / self.duration
+
+
+class Rollout:
+    """A compiled batched rollout for one scenario (compile once, call many times).
+
+    `Rollout(bundle)(gains, ics)` runs every (gains[i], ics[i]) for the scenario's
+    duration in chunks of `simulation.chunk_steps` steps, reporting progress to
+    `progress(done_steps, total_steps)` between chunks. Arrays of the same shapes reuse
+    the compiled chunk.
+    """
+
+    def __init__(self, bundle: ModelBundle, *, dtype=None, log: bool = False,
+                 chunk_steps: int | None = None, duration: float | None = None):
+        self.bundle = bundle
+        s = bundle.scenario
+        self.dtype = dtype or jnp.result_type(float)
+        self.duration = s.simulation.duration if duration is None else duration
+        self.total_steps = int(round(self.duration / s.simulation.dt))
+        period = s.controller.period_steps
+        chunk = chunk_steps or s.simulation.chunk_steps
+        chunk = max(period, (min(chunk, self.total_steps) // period) * period)
+        self.log_every = s.simulation.log_every if log else None
+        if self.log_every is not None:
+            step = math.lcm(self.log_every, period)
+            chunk = max(step, (chunk // step) * step)
+        self.chunk_steps = chunk
+        self.n_chunks = -(-self.total_steps // chunk)
+        body = chunk_body(bundle, chunk, self.log_every)
+        self._chunk = jax.jit(jax.vmap(body, in_axes=(0, 0, 0, None, None, None)))
+        self._template = make_template(bundle, self.dtype)
+        self._thresholds = signal_thresholds(s, self.dtype)
+        self._init = jax.jit(jax.vmap(lambda ic: initial_state(bundle, ic, self.dtype)))
+
+    def __call__(self, gains: Gains, ics: TargetInitialState,
+                 progress: Callable[[int, int], None] | None = None) -> RolloutResult:
+        gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), gains)
+        ics = jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), ics)
+        batch = ics.vx.shape[0]
+        state = self._init(ics)
+        acc = jax.vmap(lambda _: initial_accumulators(self.bundle.scenario.arms.n_arms,
+                                                      self.dtype))(jnp.arange(batch))
+        logs = []
+        total = jnp.asarray(self.total_steps, jnp.int32)
+        for c in range(self.n_chunks):
+            state, acc, log = self._chunk(gains, state, acc, self._template,
+                                          self._thresholds, total)
+            if log is not None:
+                logs.append(jax.device_get(log))
+            if progress is not None:
+                jax.block_until_ready(state.qpos)
+                progress(min((c + 1) * self.chunk_steps, self.total_steps), self.total_steps)
+        log_out = None
+        if logs:
+            log_out = {k: np.concatenate([l[k] for l in logs], axis=1) for k in logs[0]}
+            keep = log_out["time"][0] <= self.duration + 1e-9
+            log_out = {k: v[:, keep] for k, v in log_out.items()}
+        acc = jax.device_get(acc)
+        return RolloutResult(
+            accumulators={k: np.asarray(getattr(acc, k)) for k in
+                          ("peak", "integral", "last_exceed", "excess", "final",
+                           "first_contact", "last_contact")},
+            diverged=np.asarray(state.diverged), diverged_at=np.asarray(state.diverged_at),
+            final_qpos=np.asarray(state.qpos), final_qvel=np.asarray(state.qvel),
+            duration=self.duration, log=log_out)
+
+
+def simulate(bundle: ModelBundle, gains: Gains, ic: TargetInitialState, *,
+             duration: float | None = None, chunk_steps: int | None = None,
+             checkpoint: bool = True, dtype=None):
+    """One environment's full rollout as a single pure, differentiable function.
+
+    Scans over chunks (each under `jax.checkpoint` when `checkpoint`, so reverse mode
+    stores one state per chunk and recomputes inside) and returns (Accumulators, SimState).
+    Use inside jit / grad / vmap; for host-side progress and big batches use `Rollout`.
+    """
+    s = bundle.scenario
+    dtype = dtype or jnp.result_type(float)
+    duration = s.simulation.duration if duration is None else duration
+    total_steps = int(round(duration / s.simulation.dt))
+    period = s.controller.period_steps
+    chunk = chunk_steps or s.simulation.chunk_steps
+    chunk = max(period, (min(chunk, total_steps) // period) * period)
+    n_chunks = -(-total_steps // chunk)
+    body = chunk_body(bundle, chunk, None)
+    template = make_template(bundle, dtype)
+    thresholds = signal_thresholds(s, dtype)
+    total = jnp.asarray(total_steps, jnp.int32)
+
+    def run_chunk(carry, _):
+        state, acc = carry
+        state, acc, _ = body(gains, state, acc, template, thresholds, total)
+        return (state, acc), None
+
+    if checkpoint:
+        run_chunk = jax.checkpoint(run_chunk)
+    carry = (initial_state(bundle, ic, dtype), initial_accumulators(s.arms.n_arms, dtype))
+    (state, acc), _ = jax.lax.scan(run_chunk, carry, None, length=n_chunks)
+    return acc, state
+
+
+def batch_size_of(tree) -> int:
+    return int(jax.tree_util.tree_leaves(tree)[0].shape[0])
+
+
+def timed(fn, *args):
+    """Runs fn(*args) and returns (result, seconds), after block_until_ready."""
+    t0 = _time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, _time.perf_counter() - t0

@@ -1,0 +1,527 @@
+"""What is simulated: the paper's space manipulator, its target, and every open choice.
+
+Everything the paper fixes (Table 1, Section 2.1, Section 4) is a default below with the
+paper as its source. Everything the paper leaves open is a named default whose docstring
+says why it has that value; all of it can be changed from a TOML file without touching
+code (`load_scenario`). Values are SI and radians internally; fields that a person types
+in other units say so in their name (`_deg`, `_cm_s`, `_deg_s`).
+
+These dataclasses are static configuration: changing one changes the compiled model.
+What varies per batch element (gains, target initial state) lives in `control.Gains` and
+`rollout.TargetInitialState`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+
+class ScenarioError(ValueError):
+    """A scenario value or file that cannot describe a physical system."""
+
+
+@dataclass(frozen=True)
+class Link:
+    """One arm link (Table 1). The joint sits at the link's left end.
+
+    `com_from_joint` is open in the paper. Left at None, it is the distance implied by
+    Table 1 for a link whose own inertia about its centre of mass is that of a uniform
+    slender rod, m L^2 / 12: J_J = m L^2 / 12 + m d^2 gives d = 0.496 m for links 1-2 and
+    0.499 m for link 3, close to mid-length, as a tube with a heavier joint end would be.
+    """
+
+    mass: float
+    length: float
+    inertia_about_joint: float
+    com_from_joint: float | None = None
+
+    @property
+    def com_distance(self) -> float:
+        """Joint-to-centre-of-mass distance along the link (m)."""
+        if self.com_from_joint is not None:
+            return self.com_from_joint
+        rod = self.mass * self.length**2 / 12.0
+        return math.sqrt(max(self.inertia_about_joint - rod, 0.0) / self.mass)
+
+    @property
+    def inertia_about_com(self) -> float:
+        """Parallel-axis theorem: J_com = J_J - m d^2 (kg m^2)."""
+        return self.inertia_about_joint - self.mass * self.com_distance**2
+
+
+TABLE1_LINKS = (
+    Link(mass=20.00, length=1.10, inertia_about_joint=6.93),
+    Link(mass=20.00, length=1.10, inertia_about_joint=6.93),
+    Link(mass=19.27, length=1.05, inertia_about_joint=6.56),
+)
+
+
+@dataclass(frozen=True)
+class Arms:
+    """Both arms: the same links (Table 1), each mounted on the base and deployed.
+
+    Open in the paper, chosen here:
+    - `mount_points` (base frame, m): the centres of the upper and lower halves of the
+      base's +x face, so the arms are symmetric about the x axis on which both centres of
+      mass lie (Section 4) and reach towards the target.
+    - `joint_angles_deg` (relative angles, first joint from the base x axis): +-(60, -60,
+      0) deg, an elbow shape that leaves each last link pointing along +x, normal to the
+      target face it meets, with the plates 1.45 m either side of the x axis, inside the
+      4.17 m target face. Arm 1 is the upper arm (+y).
+    """
+
+    links: tuple[Link, ...] = TABLE1_LINKS
+    mount_points: tuple[tuple[float, float], ...] = ((0.5, 0.5), (0.5, -0.5))
+    joint_angles_deg: tuple[tuple[float, ...], ...] = ((60.0, -60.0, 0.0), (-60.0, 60.0, 0.0))
+
+    @property
+    def n_links(self) -> int:
+        return len(self.links)
+
+    @property
+    def n_arms(self) -> int:
+        return len(self.mount_points)
+
+
+@dataclass(frozen=True)
+class Base:
+    """The SMS base (Section 2.1): a 1 m cube of 500 kg, 83.33 kg m^2 about z."""
+
+    size: float = 1.0
+    mass: float = 500.0
+    inertia: float = 83.33
+
+
+@dataclass(frozen=True)
+class Plate:
+    """The end-effector contact plate (Section 2.1): 0.1 m high, 0.35 kg, 2.95e-4 kg m^2.
+
+    `thickness` is open. Left at None it is the one a uniform rectangle needs to have the
+    paper's mass and inertia, sqrt(12 I / m - h^2) = 1.07 cm.
+    """
+
+    height: float = 0.1
+    mass: float = 0.35
+    inertia: float = 2.95e-4
+    thickness: float | None = None
+
+    @property
+    def plate_thickness(self) -> float:
+        if self.thickness is not None:
+            return self.thickness
+        return math.sqrt(max(12.0 * self.inertia / self.mass - self.height**2, 0.0))
+
+
+@dataclass(frozen=True)
+class Spring:
+    """The real end-effector spring-damper (Fig. 3, Section 2.1)."""
+
+    rest_length: float = 0.2
+    stiffness: float = 3.0e4
+    damping: float = 200.0
+
+
+@dataclass(frozen=True)
+class Target:
+    """The target satellite (Section 2.1): 2721 kg, 7895 kg m^2 about z.
+
+    Open in the paper, chosen here:
+    - `side`: a square section (a cube seen from above). None means the side a uniform
+      square of the paper's mass and inertia has, sqrt(6 I / m) = 4.17 m.
+    - `initial_gap`: 2 mm between each plate and the target face at t = 0, "end-effectors
+      very close to the target" (Section 4), so contact starts within the first 0.1 s.
+    """
+
+    mass: float = 2721.0
+    inertia: float = 7895.0
+    side: float | None = None
+    initial_gap: float = 0.002
+
+    @property
+    def target_side(self) -> float:
+        if self.side is not None:
+            return self.side
+        return math.sqrt(6.0 * self.inertia / self.mass)
+
+
+@dataclass(frozen=True)
+class TargetMotion:
+    """The target's initial velocity (Section 4, nominal case)."""
+
+    vx_cm_s: float = -5.0
+    vy_cm_s: float = 0.0
+    rate_deg_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class Contact:
+    """The plate-target contact law (open in the paper; Adams uses an impact function).
+
+    `law = "penalty"` (default): normal force k d^e + c(d) d', where d is the penetration
+    and c(d) ramps the damping in smoothly from 0 to `damping` over `damping_depth`, so
+    the force is continuous at first touch (the Adams IMPACT law), with Coulomb friction
+    smoothed as mu F_n tanh(v_t / `friction_velocity`). Computed in JAX and applied as
+    external forces, so it is differentiable and needs no constraint solver.
+    - `stiffness` 1e6 N/m^1.5 with `exponent` 1.5 (Hertz-like): 0.2 mm of penetration
+      carries 3 N and the contact is 30x stiffer than the plate's own spring at 40 N, so
+      the spring-damper of Fig. 3, not the contact, sets how the impact is absorbed.
+    - `damping` 100 N s/m reached at `damping_depth` 0.1 mm: a weakly lossy impact.
+    - `friction` 0.1, `friction_velocity` 1 mm/s: metal on metal in vacuum, low.
+
+    `law = "mjx"`: MuJoCo's own soft contact between the plate and target boxes, through
+    explicit contact pairs, with `solref` and `solimp`, and `solver_iterations` fixed so
+    reverse-mode gradients work.
+    """
+
+    law: str = "penalty"
+    stiffness: float = 1.0e6
+    exponent: float = 1.5
+    damping: float = 100.0
+    damping_depth: float = 1.0e-4
+    friction: float = 0.1
+    friction_velocity: float = 1.0e-3
+    solref: tuple[float, float] = (0.005, 1.0)
+    solimp: tuple[float, float, float] = (0.9, 0.95, 0.001)
+    solver_iterations: int = 1
+
+
+@dataclass(frozen=True)
+class BasePD:
+    """Base PD gains (Eqs. 7-8). The paper takes them from its ref. [8] without values.
+
+    Chosen: K_pT = K_pR = 1 s^-2, K_dT = K_dR = 2 s^-1, a critically damped 1 rad/s
+    loop, slow beside the impact but fast enough to hold the base within centimetres while
+    the arms take the target's momentum (0.1 / 0.6 let the base drift 20 cm in an
+    independent run of the same law).
+    """
+
+    kp_T: float = 1.0
+    kp_R: float = 1.0
+    kd_T: float = 2.0
+    kd_R: float = 2.0
+
+
+@dataclass(frozen=True)
+class Impedance:
+    """Default Impedance Control gains (Eq. 4), one set for both arms.
+
+    The Table 2 row m_T = 10, c_T = 500, k_T = 0.5 (1:50:0.05) until the grid picks the
+    best set.
+    """
+
+    m_T: float = 10.0
+    c_T: float = 500.0
+    k_T: float = 0.5
+    m_R: float = 100.0
+    c_R: float = 5000.0
+    k_R: float = 5.0
+
+
+@dataclass(frozen=True)
+class Controller:
+    """Which form of the control law runs, and how often.
+
+    - `variant = "paper"`: Eqs. 6, 9 and 11-13 as printed (minimum-norm Q'' over all of Q,
+      u = B^+(H Q'' + bias - F')). `"reaction_aware"`: both arms' torques solved through
+      the full dynamics so that Eq. 5 holds (Umetani-Yoshida generalized Jacobian).
+    - `pinv_damping`: lambda of the damped pseudo-inverse A^T (A A^T + lambda^2 I)^-1; 1e-6
+      in the units of M_i J (kg m) leaves the regular solution unchanged to 1e-10 and caps
+      the gain near singular configurations at 1 / (2 lambda).
+    - `period_steps`: the controller runs every this many physics steps (zero-order hold).
+    """
+
+    variant: str = "paper"
+    pinv_damping: float = 1.0e-6
+    period_steps: int = 1
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """Time integration (open in the paper).
+
+    - `dt` 1 ms, chosen by the convergence study in docs/convergence.md.
+    - `duration` 60 s (Section 4).
+    - `chunk_steps`: steps per jitted chunk; memory is bounded by one chunk.
+    - `log_every`: steps between logged samples when signals are logged for figures.
+    """
+
+    dt: float = 1.0e-3
+    duration: float = 60.0
+    chunk_steps: int = 2000
+    log_every: int = 50
+
+
+@dataclass(frozen=True)
+class Requirements:
+    """Section 4.1 thresholds (the paper's example values) and how they are judged."""
+
+    max_contact_force: float = 1.0
+    distance_tolerance: float = 0.05
+    max_base_displacement: float = 0.05
+    max_base_attitude_deg: float = 2.0
+    max_target_speed_cm_s: float = 0.5
+    max_target_rate_deg_s: float = 0.05
+    hold_time: float = 10.0
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Eq. 15 weights P_i = P_i1 P_i2 for the seven terms of Eq. 16.
+
+    P_i2 are the paper's (1, 10, 1, 1, 10, 1, 1). The non-dimensionalisation coefficients
+    P_i1 are open: each is the inverse of a reference scale of its term, here the Section
+    4.1 threshold for e_T, e_R, e_Tt, e_Rt and the base actions that hold the base's
+    500 kg against the nominal target's momentum for u_T, u_R, u_J (see docs/calibration).
+    """
+
+    reference_scales: tuple[float, ...] = (0.05, math.radians(2.0), 10.0, 10.0, 10.0, 0.005,
+                                           math.radians(0.05))
+    relevance: tuple[float, ...] = (1.0, 10.0, 1.0, 1.0, 10.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything that defines one capture problem."""
+
+    base: Base = field(default_factory=Base)
+    arms: Arms = field(default_factory=Arms)
+    plate: Plate = field(default_factory=Plate)
+    spring: Spring = field(default_factory=Spring)
+    target: Target = field(default_factory=Target)
+    target_motion: TargetMotion = field(default_factory=TargetMotion)
+    contact: Contact = field(default_factory=Contact)
+    base_pd: BasePD = field(default_factory=BasePD)
+    impedance: Impedance = field(default_factory=Impedance)
+    controller: Controller = field(default_factory=Controller)
+    simulation: Simulation = field(default_factory=Simulation)
+    requirements: Requirements = field(default_factory=Requirements)
+    cost: CostWeights = field(default_factory=CostWeights)
+
+    def __post_init__(self):
+        validate(self)
+
+    def replace(self, **sections: Any) -> "Scenario":
+        return dataclasses.replace(self, **sections)
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.simulation.duration / self.simulation.dt))
+
+
+# ---------------------------------------------------------------------------------------
+# Validation
+
+
+def _require(ok: bool, name: str, allowed: str, value: Any) -> None:
+    if not ok:
+        raise ScenarioError(f"{name} = {value!r} is out of range: allowed {allowed}")
+
+
+def _finite(name: str, value: Any) -> None:
+    _require(isinstance(value, (int, float)) and not isinstance(value, bool)
+             and math.isfinite(value), name, "a finite number", value)
+
+
+def _positive(name: str, value: Any) -> None:
+    _finite(name, value)
+    _require(value > 0, name, "> 0", value)
+
+
+def _non_negative(name: str, value: Any) -> None:
+    _finite(name, value)
+    _require(value >= 0, name, ">= 0", value)
+
+
+def validate(s: Scenario) -> None:
+    """Refuses values that cannot describe the physical system, naming the field."""
+    for name in ("size", "mass", "inertia"):
+        _positive(f"base.{name}", getattr(s.base, name))
+    arms = s.arms
+    _require(arms.n_links >= 1, "arms.links", "at least one link", arms.n_links)
+    _require(arms.n_arms == 2, "arms.mount_points", "exactly two arms", arms.n_arms)
+    for i, link in enumerate(arms.links):
+        p = f"arms.links[{i}]"
+        _positive(f"{p}.mass", link.mass)
+        _positive(f"{p}.length", link.length)
+        _positive(f"{p}.inertia_about_joint", link.inertia_about_joint)
+        if link.com_from_joint is not None:
+            _non_negative(f"{p}.com_from_joint", link.com_from_joint)
+            _require(link.com_from_joint <= link.length, f"{p}.com_from_joint",
+                     f"<= the link length {link.length}", link.com_from_joint)
+        bound = link.mass * link.com_distance**2
+        _require(link.inertia_about_joint > bound, f"{p}.inertia_about_joint",
+                 f"> m d^2 = {bound:.4g} kg m^2 for its centre of mass at "
+                 f"d = {link.com_distance:.4g} m", link.inertia_about_joint)
+    for k, point in enumerate(arms.mount_points):
+        _require(len(point) == 2, f"arms.mount_points[{k}]", "an (x, y) pair", point)
+        for v in point:
+            _finite(f"arms.mount_points[{k}]", v)
+    _require(len(arms.joint_angles_deg) == arms.n_arms, "arms.joint_angles_deg",
+             f"one list per arm ({arms.n_arms})", len(arms.joint_angles_deg))
+    for k, angles in enumerate(arms.joint_angles_deg):
+        _require(len(angles) == arms.n_links, f"arms.joint_angles_deg[{k}]",
+                 f"{arms.n_links} angles (one per link)", angles)
+        for v in angles:
+            _finite(f"arms.joint_angles_deg[{k}]", v)
+    for name in ("height", "mass", "inertia"):
+        _positive(f"plate.{name}", getattr(s.plate, name))
+    if s.plate.thickness is not None:
+        _positive("plate.thickness", s.plate.thickness)
+    _require(s.plate.plate_thickness > 0, "plate.inertia",
+             f"> m h^2 / 12 = {s.plate.mass * s.plate.height**2 / 12:.4g} kg m^2 "
+             "(or give plate.thickness)", s.plate.inertia)
+    _positive("spring.rest_length", s.spring.rest_length)
+    _positive("spring.stiffness", s.spring.stiffness)
+    _non_negative("spring.damping", s.spring.damping)
+    _positive("target.mass", s.target.mass)
+    _positive("target.inertia", s.target.inertia)
+    if s.target.side is not None:
+        _positive("target.side", s.target.side)
+    _non_negative("target.initial_gap", s.target.initial_gap)
+    for name in ("vx_cm_s", "vy_cm_s", "rate_deg_s"):
+        _finite(f"target_motion.{name}", getattr(s.target_motion, name))
+    c = s.contact
+    _require(c.law in ("penalty", "mjx"), "contact.law", "'penalty' or 'mjx'", c.law)
+    _positive("contact.stiffness", c.stiffness)
+    _finite("contact.exponent", c.exponent)
+    _require(1.0 <= c.exponent <= 3.0, "contact.exponent", "[1, 3]", c.exponent)
+    _non_negative("contact.damping", c.damping)
+    _positive("contact.damping_depth", c.damping_depth)
+    _non_negative("contact.friction", c.friction)
+    _positive("contact.friction_velocity", c.friction_velocity)
+    _require(len(c.solref) == 2, "contact.solref", "two numbers", c.solref)
+    _require(len(c.solimp) == 3, "contact.solimp", "three numbers", c.solimp)
+    _require(isinstance(c.solver_iterations, int) and c.solver_iterations >= 1,
+             "contact.solver_iterations", "an integer >= 1", c.solver_iterations)
+    for name in ("kp_T", "kp_R", "kd_T", "kd_R"):
+        _non_negative(f"base_pd.{name}", getattr(s.base_pd, name))
+    for name in ("m_T", "m_R"):
+        _positive(f"impedance.{name}", getattr(s.impedance, name))
+    for name in ("c_T", "k_T", "c_R", "k_R"):
+        _non_negative(f"impedance.{name}", getattr(s.impedance, name))
+    ctl = s.controller
+    _require(ctl.variant in ("paper", "reaction_aware"), "controller.variant",
+             "'paper' or 'reaction_aware'", ctl.variant)
+    _non_negative("controller.pinv_damping", ctl.pinv_damping)
+    _require(isinstance(ctl.period_steps, int) and ctl.period_steps >= 1,
+             "controller.period_steps", "an integer >= 1", ctl.period_steps)
+    sim = s.simulation
+    _positive("simulation.dt", sim.dt)
+    _require(sim.dt <= 0.01, "simulation.dt", "<= 0.01 s (the plate spring's period is 21 ms)",
+             sim.dt)
+    _positive("simulation.duration", sim.duration)
+    for name in ("chunk_steps", "log_every"):
+        v = getattr(sim, name)
+        _require(isinstance(v, int) and v >= 1, f"simulation.{name}", "an integer >= 1", v)
+    r = s.requirements
+    for f_ in dataclasses.fields(r):
+        _positive(f"requirements.{f_.name}", getattr(r, f_.name))
+    _require(len(s.cost.reference_scales) == 7, "cost.reference_scales",
+             "seven numbers (Eq. 16)", s.cost.reference_scales)
+    _require(len(s.cost.relevance) == 7, "cost.relevance", "seven numbers (Eq. 16)",
+             s.cost.relevance)
+    for i, v in enumerate(s.cost.reference_scales):
+        _positive(f"cost.reference_scales[{i}]", v)
+    for i, v in enumerate(s.cost.relevance):
+        _non_negative(f"cost.relevance[{i}]", v)
+
+
+# ---------------------------------------------------------------------------------------
+# TOML
+
+
+def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
+    """Builds dataclass `cls` from a TOML table, refusing unknown keys by name."""
+    if not isinstance(data, Mapping):
+        raise ScenarioError(f"{where} must be a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ScenarioError(f"unknown key {where}.{unknown[0]}: allowed keys are "
+                            f"{', '.join(sorted(known))}")
+    kwargs = {}
+    for key, value in data.items():
+        name = f"{where}.{key}"
+        hint = hints[key]
+        if key == "links":
+            if not isinstance(value, list):
+                raise ScenarioError(f"{name} must be an array of tables")
+            value = tuple(_build(Link, v, f"{name}[{i}]") for i, v in enumerate(value))
+        elif typing.get_origin(hint) is tuple or "tuple" in str(hint):
+            value = _as_tuple(value, name)
+        elif hint in (float, "float") or str(hint) in ("float", "float | None"):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ScenarioError(f"{name} = {value!r} is out of range: allowed a number")
+            value = float(value)
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def _as_tuple(value: Any, name: str) -> tuple:
+    if not isinstance(value, list):
+        raise ScenarioError(f"{name} = {value!r} is out of range: allowed an array")
+    return tuple(_as_tuple(v, name) if isinstance(v, list) else
+                 (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
+                 for v in value)
+
+
+_SECTIONS = {f.name: f for f in dataclasses.fields(Scenario)}
+
+
+def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) -> Scenario:
+    """A scenario from nested tables; missing keys keep the values of `base`."""
+    base = base or Scenario()
+    unknown = sorted(set(data) - set(_SECTIONS))
+    if unknown:
+        raise ScenarioError(f"unknown section [{unknown[0]}]: allowed sections are "
+                            f"{', '.join(_SECTIONS)}")
+    sections = {}
+    for key, table in data.items():
+        current = getattr(base, key)
+        if not isinstance(table, Mapping):
+            raise ScenarioError(f"[{key}] must be a table")
+        merged = {f.name: getattr(current, f.name) for f in dataclasses.fields(current)}
+        built = _build(type(current), table, key)
+        merged.update({k: getattr(built, k) for k in table})
+        sections[key] = type(current)(**merged)
+    try:
+        return dataclasses.replace(base, **sections)
+    except TypeError as err:  # a wrong type deep in a value
+        raise ScenarioError(str(err)) from None
+
+
+def load_scenario(path: str | Path, base: Scenario | None = None) -> Scenario:
+    """Reads a scenario TOML file: sections named as the fields of `Scenario`."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    except OSError as err:
+        raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
+    return scenario_from_dict(data, base)
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """`section.key=value` (value in TOML syntax) as a nested dict for scenario_from_dict."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ScenarioError(f"override {text!r}: expected section.key=value")
+    dotted, raw = text.split("=", 1)
+    section, key = dotted.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return {section: {key: value}}
+
+
+def scenario_to_dict(s: Scenario) -> dict[str, Any]:
+    """Plain nested dict of every value (for summary.json and TOML export)."""
+    return dataclasses.asdict(s)
