@@ -13,7 +13,6 @@ is frozen at its last finite state and flagged, so it cannot poison anything els
 from __future__ import annotations
 
 import math
-import time as _time
 from dataclasses import dataclass
 from typing import Callable
 
@@ -303,6 +302,10 @@ class RolloutResult:
     def mean(self, name: str) -> np.ndarray:
         return self.signal("integral", name) / self.duration
 
+    def accumulators_tree(self) -> Accumulators:
+        """The accumulators as the PyTree that evaluation functions take."""
+        return Accumulators(**self.accumulators)
+
 
 class Rollout:
     """A compiled batched rollout for one scenario (compile once, call many times).
@@ -400,14 +403,3 @@ def simulate(bundle: ModelBundle, gains: Gains, ic: TargetInitialState, *,
     carry = (initial_state(bundle, ic, dtype), initial_accumulators(s.arms.n_arms, dtype))
     (state, acc), _ = jax.lax.scan(run_chunk, carry, None, length=n_chunks)
     return acc, state
-
-
-def batch_size_of(tree) -> int:
-    return int(jax.tree_util.tree_leaves(tree)[0].shape[0])
-
-
-def timed(fn, *args):
-    """Runs fn(*args) and returns (result, seconds), after block_until_ready."""
-    t0 = _time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    return out, _time.perf_counter() - t0

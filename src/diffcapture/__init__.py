@@ -1,0 +1,31 @@
+"""diffcapture: a batched, differentiable MJX simulator of a two-arm space manipulator
+making first contact with a tumbling target, and a gain-tuning workbench on top of it.
+
+The public API, one name a line.
+"""
+
+import contextlib as _contextlib
+import io as _io
+
+# mujoco.mjx prints a line on import when its optional Warp backend is absent; the JAX
+# backend used here does not need it.
+with _contextlib.redirect_stdout(_io.StringIO()):
+    from mujoco import mjx as _mjx  # noqa: F401
+
+from diffcapture.scenario import Scenario
+from diffcapture.scenario import ScenarioError
+from diffcapture.scenario import load_scenario
+from diffcapture.scenario import scenario_from_dict
+from diffcapture.mjcf import ModelBundle
+from diffcapture.mjcf import build_model
+from diffcapture.mjcf import export_mjcf
+from diffcapture.control import Gains
+from diffcapture.control import ImpedanceGains
+from diffcapture.control import BasePDGains
+from diffcapture.control import make_gains
+from diffcapture.control import stack_gains
+from diffcapture.rollout import SIGNALS
+from diffcapture.rollout import Rollout
+from diffcapture.rollout import RolloutResult
+from diffcapture.rollout import TargetInitialState
+from diffcapture.rollout import simulate
