@@ -46,6 +46,9 @@ def scenario_from_args(args):
 def _job_registrars():
     """Each job's register(); imported here so that `diffcapture --help` lists them."""
     registrars = [_register_export]
+    from diffcapture import sweep_cli; registrars.append(sweep_cli.register)  # grid, range
+    from diffcapture import tune; registrars.append(tune.register)  # tune
+    from diffcapture import nominal; registrars.append(nominal.register)  # nominal
     return registrars
 
 

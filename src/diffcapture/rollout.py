@@ -359,7 +359,10 @@ class Rollout:
         log_out = None
         if logs:
             log_out = {k: np.concatenate([l[k] for l in logs], axis=1) for k in logs[0]}
-            keep = log_out["time"][0] <= self.duration + 1e-9
+            # Half a step of slack: in float32, step * dt at the last step can round
+            # just above the duration.
+            half_step = 0.5 * self.bundle.scenario.simulation.dt
+            keep = log_out["time"][0] <= self.duration + half_step
             log_out = {k: v[:, keep] for k, v in log_out.items()}
         acc = jax.device_get(acc)
         return RolloutResult(

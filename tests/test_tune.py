@@ -1,0 +1,252 @@
+"""Gradient tuning: the full pipeline's gradient (rollout -> requirements / Eq. 15 ->
+objective) against central finite differences, checkpointed against plain reverse mode,
+optimiser steps that lower the objective, the per-start guards, and named errors.
+
+A gradient compile of this model costs minutes on a 2-core CPU, so the whole file shares
+two: one checkpointed step (`tuner`, 2 starts, 1 target state, 0.25 s) used by every
+gradient test and by the CLI test (same shapes, so JAX's persistent cache serves it), and
+one plain (un-checkpointed) step for the comparison.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffcapture.cli import main as cli_main
+from diffcapture.control import make_gains, stack_gains
+from diffcapture.scenario import ScenarioError, load_scenario
+from diffcapture.rollout import TargetInitialState
+from diffcapture.tune import (GainSpace, TuneOptions, Tuner, _unflatten, gains_to_toml, ic_grid,
+                              ic_samples, load_gains_toml, parse_start, perturbed_starts,
+                              plot_history, table2_gains, write_history_csv)
+
+# 0.25 s: contact begins at about 0.03 s, so the horizon holds the impact and its first
+# rebound; 5 checkpointed chunks of 50 steps.
+DURATION = 0.25
+OPTIONS = TuneOptions(iterations=4, learning_rate=0.05, duration=DURATION, chunk_steps=50,
+                      tune_base_pd=True)
+# Central differences in log-gain space: truncation ~ h^2, rounding ~ 1e-16 / h.
+FD_STEP = 1e-4
+FD_RTOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def tuner(bundle):
+    return Tuner(bundle, OPTIONS)
+
+
+@pytest.fixture(scope="module")
+def start(scenario):
+    return make_gains(scenario)
+
+
+@pytest.fixture(scope="module")
+def nominal_ic(scenario):
+    return TargetInitialState.from_scenario(scenario)
+
+
+@pytest.fixture(scope="module")
+def at_start(tuner, start, nominal_ic):
+    """The objective's metrics and gradient at the default gains (both starts alike)."""
+    return tuner.evaluate(stack_gains([start, start]), nominal_ic)
+
+
+def test_gradient_matches_central_differences_for_every_gain(tuner, start, nominal_ic,
+                                                             at_start):
+    space = tuner.space
+    assert space.names == ("m_T", "c_T", "k_T", "m_R", "c_R", "k_R",
+                           "kp_T", "kp_R", "kd_T", "kd_R")
+    theta = space.flatten(space.encode(jax.device_get(start)))
+    analytic = space.flatten(at_start["grads"])[0]
+    np.testing.assert_allclose(space.flatten(at_start["grads"])[1], analytic, rtol=0, atol=0)
+    scale = np.max(np.abs(analytic))
+    assert np.isfinite(scale) and scale > 0
+    fd = np.empty_like(analytic)
+    for j in range(len(theta)):
+        plus, minus = theta.copy(), theta.copy()
+        plus[j] += FD_STEP
+        minus[j] -= FD_STEP
+        pair = stack_gains([space.decode(_unflatten(space, p), start) for p in (plus, minus)])
+        loss = tuner.evaluate(pair, nominal_ic)["loss"]
+        fd[j] = (loss[0] - loss[1]) / (2 * FD_STEP)
+    # Each component to FD_RTOL of itself, or of the largest component where it is tiny.
+    np.testing.assert_allclose(analytic, fd, rtol=FD_RTOL, atol=FD_RTOL * scale)
+
+
+def test_loss_is_J_plus_penalty_and_J_is_exact(tuner, at_start):
+    m = at_start
+    assert np.isfinite(m["J"][0]) and m["J"][0] > 0
+    np.testing.assert_allclose(m["loss"], m["J"] + m["penalty"], rtol=1e-12)
+    # On 0.25 s the target is still far above 0.5 cm/s: requirement 4 must be penalised.
+    assert m["margins"][0][3] < 0 and m["penalty"][0] > 0
+
+
+def test_checkpointed_and_plain_gradients_agree(bundle, tuner, start, nominal_ic, at_start):
+    plain = Tuner(bundle, dataclasses.replace(OPTIONS, checkpoint=False))
+    m = plain.evaluate(stack_gains([start, start]), nominal_ic)
+    np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=1e-12)
+    np.testing.assert_allclose(plain.space.flatten(m["grads"]),
+                               tuner.space.flatten(at_start["grads"]), rtol=1e-9, atol=0)
+
+
+@pytest.fixture(scope="module")
+def runaway(start):
+    """A start whose base PD gain is absurd: the base command overflows after impact."""
+    return start.replace(base_pd=start.base_pd.replace(kp_T=jnp.asarray(1e300)))
+
+
+@pytest.fixture(scope="module")
+def run_result(tuner, start, runaway, nominal_ic):
+    return tuner.run(stack_gains([start, runaway]), nominal_ic)
+
+
+def test_optimiser_steps_lower_the_objective(run_result):
+    loss = run_result.history["loss"][:, 0]
+    assert np.all(np.isfinite(loss))
+    # Each Adam step goes downhill here, and four of them cut the loss by > 1 %.
+    assert np.all(np.diff(loss) < 0), loss
+    assert loss[-1] < 0.99 * loss[0], loss
+    assert run_result.best_iteration[0] == OPTIONS.iterations - 1
+    assert run_result.messages[0] is None
+
+
+def test_optimiser_moves_along_the_known_descent_direction(run_result, at_start, tuner):
+    # The first Adam step (after clipping) moves each log gain by -lr * sign(gradient).
+    g0 = tuner.space.flatten(at_start["grads"])[0]
+    p = run_result.history["params"][:, 0]
+    step = p[1] - p[0]
+    big = np.abs(g0) > 1e-6 * np.max(np.abs(g0))
+    np.testing.assert_allclose(step[big], -OPTIONS.learning_rate * np.sign(g0[big]),
+                               rtol=1e-6)
+
+
+def test_a_diverging_start_stops_alone(run_result):
+    msg = run_result.messages[1]
+    assert msg is not None and "start 1 stopped at iteration" in msg and "diverged" in msg
+    stopped = int(msg.split("iteration ")[1].split(":")[0])
+    assert np.all(np.isnan(run_result.history["loss"][stopped + 1:, 1]))
+    # Start 0 ran to the end and is the best; the stopped start keeps a finite iterate
+    # only if it had one before stopping.
+    assert run_result.best_start == 0
+    assert np.all(run_result.history["finite"][:, 0])
+
+
+def test_second_run_reuses_the_compiled_step(tuner, start, nominal_ic, run_result):
+    before = tuner.compile_s
+    tuner.evaluate(stack_gains([start, start]), nominal_ic)
+    assert tuner.compile_s == before and len(tuner._compiled) == 1
+
+
+def test_outputs_round_trip(run_result, tmp_path, scenario):
+    write_history_csv(run_result, tmp_path / "history.csv")
+    lines = (tmp_path / "history.csv").read_text().splitlines()
+    n_evaluated = int(np.sum(~np.isnan(run_result.history["loss"])))
+    assert len(lines) == 1 + n_evaluated
+    header = lines[0].split(",")
+    for col in ("iteration", "J", "e_T", "e_Rt", "penalty", "grad_norm", "m_T", "kd_R"):
+        assert col in header
+    best = run_result.best_gains()
+    (tmp_path / "best.toml").write_text(gains_to_toml(best, "test"))
+    back = load_gains_toml(tmp_path / "best.toml", scenario)
+    for a, b in zip(jax.tree_util.tree_leaves(best), jax.tree_util.tree_leaves(back)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15)
+    # A shared set is also a scenario file (what `nominal --scenario` reads).
+    s = load_scenario(tmp_path / "best.toml")
+    assert s.impedance.c_T == pytest.approx(float(best.impedance.c_T[0]), rel=1e-15)
+    plot_history(run_result, tmp_path / "J.png", reference_J=float(run_result.history["J"][0, 0]))
+    assert (tmp_path / "J.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_tune_writes_every_file(tmp_path, monkeypatch):
+    # Same shapes and options as `tuner`: the compiled step comes from the persistent cache.
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "tune"
+    rc = cli_main(["tune", "--out", str(out), "--duration", str(DURATION), "--chunk-steps",
+                   "50", "--tune-base-pd", "--starts", "2", "--iterations", "2"])
+    assert rc == 0
+    for name in ("history.csv", "best.toml", "summary.json", "J_vs_iteration.png"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["best"]["J"] <= summary["best"]["initial_J"]
+    assert set(tomllib.loads((out / "best.toml").read_text())) == {"impedance", "base_pd"}
+
+
+# ---------------------------------------------------------------------------------------
+# Named errors (no compile)
+
+
+def test_negative_start_gain_is_refused(scenario):
+    bad = make_gains(scenario, impedance={"c_T": -5.0})
+    with pytest.raises(ScenarioError, match=r"impedance\.c_T.*> 0"):
+        GainSpace(2).encode(bad)
+    with pytest.raises(ScenarioError, match=r"base_pd\.kd_R.*> 0"):
+        GainSpace(2, tune_base_pd=True).encode(make_gains(scenario, base_pd={"kd_R": 0.0}))
+
+
+def test_zero_learning_rate_and_other_bad_options_are_refused():
+    with pytest.raises(ScenarioError, match=r"learning_rate = 0.*> 0"):
+        TuneOptions(learning_rate=0.0)
+    with pytest.raises(ScenarioError, match="iterations"):
+        TuneOptions(iterations=0)
+    with pytest.raises(ScenarioError, match="schedule"):
+        TuneOptions(schedule="linear")
+
+
+def test_empty_initial_condition_set_is_refused(tuner, start):
+    with pytest.raises(ScenarioError, match="empty"):
+        ic_grid([], [1.0])
+    with pytest.raises(ScenarioError, match="empty"):
+        ic_samples(0)
+    empty = TargetInitialState(vx=np.zeros(0), vy=np.zeros(0), rate=np.zeros(0))
+    with pytest.raises(ScenarioError, match="empty"):
+        tuner.run(stack_gains([start, start]), empty)
+
+
+def test_cli_refuses_bad_options(tmp_path, capsys):
+    assert cli_main(["tune", "--out", str(tmp_path), "--lr", "0"]) == 2
+    assert "learning_rate" in capsys.readouterr().err
+    assert cli_main(["tune", "--out", str(tmp_path), "--start", "table2:99"]) == 2
+    assert "table2 row" in capsys.readouterr().err
+
+
+def test_gains_files_are_checked(tmp_path, scenario):
+    path = tmp_path / "g.toml"
+    path.write_text("[impedance]\nm_T = -1.0\n")
+    with pytest.raises(ScenarioError, match=r"impedance\.m_T"):
+        load_gains_toml(path, scenario)
+    path.write_text("[impedance]\nmass = 1.0\n")
+    with pytest.raises(ScenarioError, match="unknown key impedance.mass"):
+        load_gains_toml(path, scenario)
+    path.write_text("[impedance]\nk_T = [0.5, 0.7]\n")
+    g = load_gains_toml(path, scenario)
+    np.testing.assert_array_equal(np.asarray(g.impedance.k_T), [0.5, 0.7])
+    with pytest.raises(ScenarioError, match="differ between the arms"):
+        GainSpace(2).encode(g)
+    assert GainSpace(2, per_arm=True).encode(g)["log_impedance"].shape == (2, 6)
+
+
+def test_starts_from_table2_and_perturbations(scenario):
+    g = table2_gains(1, scenario)
+    np.testing.assert_allclose(np.asarray(g.impedance.m_T), 2.5)
+    np.testing.assert_allclose(np.asarray(g.impedance.k_R), 1.25)
+    assert float(parse_start("table2:35", scenario).impedance.m_T[0]) > 0
+    space = GainSpace(2)
+    batch = perturbed_starts(g, 4, space, spread=0.5, seed=1)
+    m_T = np.asarray(batch.impedance.m_T)
+    assert m_T.shape == (4, 2) and np.all(m_T > 0)
+    np.testing.assert_allclose(m_T[0], 2.5, rtol=1e-15)
+    assert len(np.unique(m_T[:, 0])) == 4
+
+
+def test_ic_grid_is_the_cartesian_product():
+    ics = ic_grid([2.5, 5.0], [1.0, 2.0, 3.0], [180.0])
+    assert ics.vx.shape == (6,)
+    np.testing.assert_allclose(np.asarray(ics.vx)[[0, 3]], [-0.025, -0.05], atol=1e-15)
+    np.testing.assert_allclose(np.degrees(np.asarray(ics.rate))[:3], [1.0, 2.0, 3.0])
