@@ -45,18 +45,24 @@ def main() -> None:
     ap.add_argument("--levels", type=int, default=2, help="number of halvings of dt")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--tolerance", type=float, default=0.02)
-    ap.add_argument("--x64", action="store_true", default=True)
+    ap.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
+    ap.add_argument("--set", action="append", default=[], dest="overrides",
+                    metavar="SECTION.KEY=VALUE", help="scenario override (repeatable)")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
-    jax.config.update("jax_enable_x64", args.x64)
+    jax.config.update("jax_enable_x64", not args.float32)
     from diffcapture import Rollout, Scenario, TargetInitialState, build_model, evaluate, make_gains
     from diffcapture import stack_gains
-    from diffcapture.scenario import scenario_from_dict
+    from diffcapture.scenario import parse_override, scenario_from_dict
+
+    base = Scenario()
+    for text in args.overrides:
+        base = scenario_from_dict(parse_override(text), base)
 
     runs = []
     for level in range(args.levels + 1):
         dt = args.dt / 2**level
-        s = scenario_from_dict({"simulation": {"dt": dt}}, Scenario())
+        s = scenario_from_dict({"simulation": {"dt": dt}}, base)
         bundle = build_model(s)
         gains = stack_gains([make_gains(s)])
         ic = jax.tree_util.tree_map(lambda x: x[None], TargetInitialState.from_scenario(s))
@@ -82,7 +88,7 @@ def main() -> None:
     dev = jax.devices()[0]
     out = {"benchmark": "time-step convergence, nominal capture", "date": datetime.date.today().isoformat(),
            "device": dev.device_kind, "platform": dev.platform, "host_cpus": os.cpu_count(), "processor": platform.processor(),
-           "x64": args.x64, "duration_s": args.duration, "tolerance": args.tolerance,
+           "x64": not args.float32, "overrides": args.overrides, "duration_s": args.duration, "tolerance": args.tolerance,
            "runs": runs, "comparisons": comparisons}
     path = Path(args.out)
     path.mkdir(parents=True, exist_ok=True)

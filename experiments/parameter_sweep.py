@@ -78,6 +78,7 @@ def plot(rows, parameter: str, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     x = np.array([r["value"] for r in rows])
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
@@ -85,13 +86,15 @@ def plot(rows, parameter: str, path: Path) -> None:
         ax1.plot(x, [r[f"{k}_margin"] for r in rows], "o-", label=k)
     ax1.axhline(0.0, color="k", lw=1, ls="--", label="threshold (margin 0)")
     ax1.set_xscale("log")
-    ax1.set_xlabel(parameter)
+    ax1.set_xlabel(f"{parameter} (scenario units)")
+    ax1.xaxis.set_minor_formatter(NullFormatter())
     ax1.set_ylabel("requirement margin, nominal case (fraction of threshold)")
     ax1.set_yscale("symlog", linthresh=1.0)
     ax1.legend(fontsize=8)
     ax2.plot(x, [100 * r["table3_pass_fraction"] for r in rows], "s-", color="C5")
     ax2.set_xscale("log")
-    ax2.set_xlabel(parameter)
+    ax2.set_xlabel(f"{parameter} (scenario units)")
+    ax2.xaxis.set_minor_formatter(NullFormatter())
     ax2.set_ylabel("Table 3 cells that pass (%)")
     ax2.set_ylim(-5, 105)
     fig.suptitle(f"Sensitivity to {parameter} (Section 4.1 requirements, cf. Tables 2-3)")

@@ -99,8 +99,7 @@ def test_eq6_identity(free_space_scenario, free_space_bundle, inputs_at, pinv_da
     u = inputs_at(qpos, qvel)
     n_arms = free_space_scenario.arms.n_arms
     g = _random_impedance(N_STATES, n_arms, seed=4)
-    assert np.all(np.abs(np.asarray(u.A_el)) > 0) or True
-    assert float(jnp.abs(u.A_el[..., :2]).min()) > 0.1  # the springs are loaded (N)
+    assert float(jnp.linalg.norm(u.A_el[..., :2], axis=-1).min()) > 1.0  # springs loaded (N)
     for arm in range(n_arms):
         qacc = jax.vmap(lambda gi, ui: impedance_qacc(gi, ui, arm, damping),
                         in_axes=(0, 0))(g, u)

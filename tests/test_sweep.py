@@ -23,6 +23,7 @@ from diffcapture import cli
 from diffcapture.evaluation import evaluate
 from diffcapture.sweep import (GAIN_COLUMNS, TABLE3_RATES_DEG_S, TABLE3_SPEEDS_CM_S,
                                ChunkLayout, EmptyRangeError, GainGrid, GridResult,
+                               IncompleteSweep,
                                InvalidGainError, NegativeGainError, UnknownColumnError,
                                gains_batch, gains_toml_text, grid_csv_text,
                                grid_from_csv_text, grid_from_toml_data, load_gains_file,
@@ -303,10 +304,11 @@ _SHARDED = textwrap.dedent("""
     many = run_batch(s, gains, ics, devices=jax.devices(), **kw)
     one = run_batch(s, gains, ics, devices=jax.devices()[:1], **kw)
     a, b = many.result, one.result
-    diffs = {k: float(np.max(np.abs(a.accumulators[k] - b.accumulators[k])))
-             for k in a.accumulators}
-    diffs["final_qpos"] = float(np.max(np.abs(a.final_qpos - b.final_qpos)))
-    diffs["final_qvel"] = float(np.max(np.abs(a.final_qvel - b.final_qvel)))
+    rel = lambda x, y: float(np.max(np.abs(x - y)) / max(np.max(np.abs(y)), 1e-300))
+    diffs = {k: rel(a.accumulators[k], b.accumulators[k]) for k in a.accumulators}
+    diffs["final_qpos"] = rel(a.final_qpos, b.final_qpos)
+    diffs["final_qvel"] = rel(a.final_qvel, b.final_qvel)
+    diffs["diverged"] = float(np.any(a.diverged != b.diverged))
     print(json.dumps({"devices": len(jax.devices()), "used": many.n_devices,
                       "diffs": diffs, "same_key": many.key == one.key}))
 """)
@@ -321,6 +323,20 @@ def test_sharded_over_four_devices_equals_one_device(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["devices"] == 4 and out["used"] == 4 and out["same_key"]
-    # Each device runs the same per-environment program on its slice: equal to rounding.
+    # Each device runs the same per-environment program on its slice. The results agree
+    # to rounding, not bit for bit: XLA vectorises a slice of one environment differently
+    # from a batch of four (measured: 3e-12 N on a 36 N peak force, relative 1e-13).
     for name, d in out["diffs"].items():
-        assert d == 0.0, (name, d)
+        assert d <= 1e-10, (name, d)
+
+
+def test_parts_compute_disjoint_chunks_and_merge(scenario, uninterrupted, tmp_path):
+    res_a, out_a = uninterrupted
+    kw = dict(duration=DURATION, max_batch=MAX_BATCH, cache_dir=tmp_path / "chunks")
+    with pytest.raises(IncompleteSweep) as err:
+        run_grid(_three_sets(scenario), scenario, part=(1, 2), **kw)
+    assert err.value.missing == [0]
+    res = run_grid(_three_sets(scenario), scenario, part=(0, 2), **kw)
+    assert res.run.computed_chunks == [0]
+    write_grid_outputs(res, scenario, tmp_path)
+    assert (tmp_path / "grid.csv").read_bytes() == (out_a / "grid.csv").read_bytes()

@@ -32,9 +32,13 @@ from diffcapture.tune import (GainSpace, TuneOptions, Tuner, _unflatten, gains_t
 DURATION = 0.25
 OPTIONS = TuneOptions(iterations=4, learning_rate=0.05, duration=DURATION, chunk_steps=50,
                       tune_base_pd=True)
-# Central differences in log-gain space: truncation ~ h^2, rounding ~ 1e-16 / h.
-FD_STEP = 1e-4
-FD_RTOL = 1e-4
+# Central differences in log-gain space. Measured at the default gains on this horizon:
+# h = 1e-3 matches every component whose size is above 1e-6 of the largest to <= 1.3e-4
+# relative; k_R's gradient is 1e-7 of the largest (the rotational stiffness hardly acts in
+# 0.25 s) and below what differences resolve here, so it gets the absolute floor.
+FD_STEP = 1e-3
+FD_RTOL = 1e-3
+FD_ATOL_OF_LARGEST = 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -58,17 +62,12 @@ def at_start(tuner, start, nominal_ic):
     return tuner.evaluate(stack_gains([start, start]), nominal_ic)
 
 
-def test_gradient_matches_central_differences_for_every_gain(tuner, start, nominal_ic,
-                                                             at_start):
+@pytest.fixture(scope="module")
+def fd_gradient(tuner, start, nominal_ic):
+    """Central differences of the loss in every log gain (one pair of starts a call)."""
     space = tuner.space
-    assert space.names == ("m_T", "c_T", "k_T", "m_R", "c_R", "k_R",
-                           "kp_T", "kp_R", "kd_T", "kd_R")
     theta = space.flatten(space.encode(jax.device_get(start)))
-    analytic = space.flatten(at_start["grads"])[0]
-    np.testing.assert_allclose(space.flatten(at_start["grads"])[1], analytic, rtol=0, atol=0)
-    scale = np.max(np.abs(analytic))
-    assert np.isfinite(scale) and scale > 0
-    fd = np.empty_like(analytic)
+    fd = np.empty_like(theta)
     for j in range(len(theta)):
         plus, minus = theta.copy(), theta.copy()
         plus[j] += FD_STEP
@@ -76,8 +75,19 @@ def test_gradient_matches_central_differences_for_every_gain(tuner, start, nomin
         pair = stack_gains([space.decode(_unflatten(space, p), start) for p in (plus, minus)])
         loss = tuner.evaluate(pair, nominal_ic)["loss"]
         fd[j] = (loss[0] - loss[1]) / (2 * FD_STEP)
-    # Each component to FD_RTOL of itself, or of the largest component where it is tiny.
-    np.testing.assert_allclose(analytic, fd, rtol=FD_RTOL, atol=FD_RTOL * scale)
+    return fd
+
+
+def test_gradient_matches_central_differences_for_every_gain(tuner, at_start, fd_gradient):
+    space = tuner.space
+    assert space.names == ("m_T", "c_T", "k_T", "m_R", "c_R", "k_R",
+                           "kp_T", "kp_R", "kd_T", "kd_R")
+    analytic = space.flatten(at_start["grads"])[0]
+    np.testing.assert_array_equal(space.flatten(at_start["grads"])[1], analytic)
+    scale = np.max(np.abs(analytic))
+    assert np.isfinite(scale) and scale > 0
+    np.testing.assert_allclose(analytic, fd_gradient, rtol=FD_RTOL,
+                               atol=FD_ATOL_OF_LARGEST * scale)
 
 
 def test_loss_is_J_plus_penalty_and_J_is_exact(tuner, at_start):
@@ -117,14 +127,16 @@ def test_optimiser_steps_lower_the_objective(run_result):
     assert run_result.messages[0] is None
 
 
-def test_optimiser_moves_along_the_known_descent_direction(run_result, at_start, tuner):
-    # The first Adam step (after clipping) moves each log gain by -lr * sign(gradient).
-    g0 = tuner.space.flatten(at_start["grads"])[0]
+def test_optimiser_moves_along_the_known_descent_direction(run_result, fd_gradient):
+    # The direction downhill is known from finite differences alone; Adam's first step
+    # (after clipping) moves each log gain by -lr * sign(gradient).
     p = run_result.history["params"][:, 0]
     step = p[1] - p[0]
-    big = np.abs(g0) > 1e-6 * np.max(np.abs(g0))
-    np.testing.assert_allclose(step[big], -OPTIONS.learning_rate * np.sign(g0[big]),
-                               rtol=1e-6)
+    clipped = fd_gradient * min(1.0, OPTIONS.clip_norm / np.linalg.norm(fd_gradient))
+    clear = np.abs(clipped) > 1e-5  # well above Adam's eps = 1e-8
+    assert clear.sum() >= 8
+    np.testing.assert_allclose(step[clear], -OPTIONS.learning_rate * np.sign(fd_gradient[clear]),
+                               rtol=1e-3)
 
 
 def test_a_diverging_start_stops_alone(run_result):
@@ -250,3 +262,21 @@ def test_ic_grid_is_the_cartesian_product():
     assert ics.vx.shape == (6,)
     np.testing.assert_allclose(np.asarray(ics.vx)[[0, 3]], [-0.025, -0.05], atol=1e-15)
     np.testing.assert_allclose(np.degrees(np.asarray(ics.rate))[:3], [1.0, 2.0, 3.0])
+
+
+@pytest.mark.slow
+def test_robust_objective_is_the_mean_over_initial_states(bundle, tuner, start):
+    # A third gradient compile (two initial states), hence slow; the per-state objective
+    # it averages is the one the fast tests check.
+    ics = ic_grid([5.0, 10.0], [1.0])
+    robust = Tuner(bundle, OPTIONS).evaluate(stack_gains([start, start]), ics)
+    singles = [tuner.evaluate(stack_gains([start, start]),
+                              jax.tree_util.tree_map(lambda x: x[i:i + 1], ics))
+               for i in range(2)]
+    np.testing.assert_allclose(robust["loss"][0], np.mean([m["loss"][0] for m in singles]),
+                               rtol=1e-12)
+    np.testing.assert_allclose(tuner.space.flatten(robust["grads"])[0],
+                               np.mean([tuner.space.flatten(m["grads"])[0] for m in singles], 0),
+                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(robust["margins"][0],
+                               np.minimum(singles[0]["margins"][0], singles[1]["margins"][0]))

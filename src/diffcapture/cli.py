@@ -27,6 +27,26 @@ def _register_export(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _register_scenario(sub) -> None:
+    p = sub.add_parser("scenario", help="print (or write) the effective scenario as TOML")
+    p.add_argument("--write", metavar="FILE", help="write it to FILE instead of stdout")
+    add_scenario_arguments(p)
+
+    def run(args) -> int:
+        from diffcapture.scenario import scenario_to_toml
+
+        text = scenario_to_toml(scenario_from_args(args))
+        if args.write:
+            with open(args.write, "w") as fh:
+                fh.write(text)
+            print(f"wrote {args.write}")
+        else:
+            print(text)
+        return 0
+
+    p.set_defaults(func=run)
+
+
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     """--scenario FILE and --set section.key=value, shared by every job."""
     p.add_argument("--scenario", metavar="FILE", help="scenario TOML file")
@@ -45,7 +65,7 @@ def scenario_from_args(args):
 
 def _job_registrars():
     """Each job's register(); imported here so that `diffcapture --help` lists them."""
-    registrars = [_register_export]
+    registrars = [_register_export, _register_scenario]
     from diffcapture import sweep_cli; registrars.append(sweep_cli.register)  # grid, range
     from diffcapture import tune; registrars.append(tune.register)  # tune
     from diffcapture import nominal; registrars.append(nominal.register)  # nominal

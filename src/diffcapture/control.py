@@ -262,9 +262,13 @@ def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle)
     arm_dofs = lay.arm_dofs.reshape(-1)
     J_all = u.J_ll.reshape(n_arms * 3, nv)
     # H^-1 applied to the arm selection matrix and to the known forces, in one solve.
+    # MuJoCo's Euler integrates joint damping (the plates' dampers) implicitly, so the
+    # acceleration a step realises is (H + dt D)^-1 f; solving with that matrix makes
+    # Eq. 5 hold step by step (with H alone the residual is 25x larger along x).
     rhs = jnp.concatenate([jnp.eye(nv, dtype=u.H.dtype)[:, arm_dofs],
                            (base_force - bias)[:, None]], axis=1)
-    sol = jnp.linalg.solve(u.H, rhs)
+    damping_dt = bundle.scenario.simulation.dt * bundle.mj_model.dof_damping
+    sol = jnp.linalg.solve(u.H + jnp.diag(jnp.asarray(damping_dt, u.H.dtype)), rhs)
     A = J_all @ sol[:, :-1]
     xdd_des = jnp.concatenate([impedance_endpoint_acceleration(gains.impedance, u, k)
                                for k in range(n_arms)])

@@ -172,17 +172,23 @@ class _SystemArtist:
                 *self.plates]
 
 
-def _scene_limits(poses: SystemPoses, s: Scenario, margin: float = 0.4):
+def _square_corners(xy: np.ndarray, angle: np.ndarray, half: float) -> np.ndarray:
+    """Corners (T, 4, 2) of squares of half side `half` at centres xy (T, 2)."""
+    local = half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=float)
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    return np.stack([xy[:, None, 0] + c * local[:, 0] - s * local[:, 1],
+                     xy[:, None, 1] + s * local[:, 0] + c * local[:, 1]], axis=-1)
+
+
+def _scene_limits(poses: SystemPoses, s: Scenario, margin: float = 0.3):
     """Axis limits that contain every drawn body at every instant."""
-    reach_t = s.target.target_side / math.sqrt(2)
-    reach_b = s.base.size / math.sqrt(2)
-    xs = np.concatenate([poses.arm_points[..., 0].ravel(), poses.plate_xy[..., 0].ravel(),
-                         poses.base_xy[:, 0] - reach_b, poses.base_xy[:, 0] + reach_b,
-                         poses.target_xy[:, 0] - reach_t, poses.target_xy[:, 0] + reach_t])
-    ys = np.concatenate([poses.arm_points[..., 1].ravel(), poses.plate_xy[..., 1].ravel(),
-                         poses.base_xy[:, 1] - reach_b, poses.base_xy[:, 1] + reach_b,
-                         poses.target_xy[:, 1] - reach_t, poses.target_xy[:, 1] + reach_t])
-    return (xs.min() - margin, xs.max() + margin), (ys.min() - margin, ys.max() + margin)
+    pts = np.concatenate([
+        poses.arm_points.reshape(-1, 2), poses.plate_xy.reshape(-1, 2),
+        _square_corners(poses.base_xy, poses.base_angle, s.base.size / 2).reshape(-1, 2),
+        _square_corners(poses.target_xy, poses.target_angle,
+                        s.target.target_side / 2).reshape(-1, 2)])
+    lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+    return (lo[0], hi[0]), (lo[1], hi[1])
 
 
 def sketch_instants(duration: float, count: int = 6) -> np.ndarray:

@@ -245,13 +245,15 @@ class Controller:
 class Simulation:
     """Time integration (open in the paper).
 
-    - `dt` 1 ms, chosen by the convergence study in docs/convergence.md.
+    - `dt` 2 ms, chosen by the convergence study (benchmarks/convergence.py,
+      docs/convergence.md): on the nominal capture every Section 4.1 quantity at 2 ms is
+      within 1.3 % of its value at 1 ms, and 1 ms within 0.6 % of 0.5 ms (float64, CPU).
     - `duration` 60 s (Section 4).
     - `chunk_steps`: steps per jitted chunk; memory is bounded by one chunk.
     - `log_every`: steps between logged samples when signals are logged for figures.
     """
 
-    dt: float = 1.0e-3
+    dt: float = 2.0e-3
     duration: float = 60.0
     chunk_steps: int = 2000
     log_every: int = 50
@@ -525,3 +527,42 @@ def parse_override(text: str) -> dict[str, Any]:
 def scenario_to_dict(s: Scenario) -> dict[str, Any]:
     """Plain nested dict of every value (for summary.json and TOML export)."""
     return dataclasses.asdict(s)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else
+                                                 ("inf" if v > 0 else "-inf"))
+    return str(v)
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """The scenario as a TOML file that `load_scenario` reads back to the same values.
+
+    Derived defaults left at None (link centres of mass, plate thickness, target side)
+    are omitted, so they stay derived when masses or inertias are edited.
+    """
+    lines = []
+    for section in dataclasses.fields(s):
+        value = getattr(s, section.name)
+        lines.append(f"[{section.name}]")
+        for f_ in dataclasses.fields(value):
+            v = getattr(value, f_.name)
+            if v is None or f_.name == "links":
+                continue
+            lines.append(f"{f_.name} = {_toml_value(v)}")
+        if section.name == "arms":
+            for link in value.links:
+                lines.append("[[arms.links]]")
+                for f_ in dataclasses.fields(link):
+                    v = getattr(link, f_.name)
+                    if v is not None:
+                        lines.append(f"{f_.name} = {_toml_value(v)}")
+        lines.append("")
+    return "\n".join(lines)

@@ -683,13 +683,13 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
             raise GridError(f"part {i}/{m}: needs a cache folder and 0 <= i < n")
     rollout = None
     missing: list[int] = []
-    parts: list[dict[str, np.ndarray]] = []
+    pieces: list[dict[str, np.ndarray]] = []
     run = BatchRun(result=None, key=key, layout=layout, n_devices=n_dev)  # type: ignore
     for c in range(layout.n_chunks):
         lo, hi = layout.bounds(c)
         path = chunk_dir / f"chunk_{c:05d}.npz" if chunk_dir is not None else None
         if path is not None and path.exists():
-            parts.append(_load_chunk(path))
+            pieces.append(_load_chunk(path))
         elif part is not None and c % part[1] != part[0]:
             missing.append(c)
             continue
@@ -705,11 +705,11 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
                                                           layout.n_chunks)
             res = rollout(g, x, progress=inner)
             keep = hi - lo
-            part = {f"acc_{k}": v[:keep] for k, v in res.accumulators.items()}
-            part.update({k: getattr(res, k)[:keep] for k in _RESULT_ARRAYS})
+            piece = {f"acc_{k}": v[:keep] for k, v in res.accumulators.items()}
+            piece.update({k: getattr(res, k)[:keep] for k in _RESULT_ARRAYS})
             if path is not None:
                 _save_chunk(path, res, keep)
-            parts.append(part)
+            pieces.append(piece)
             run.computed_chunks.append(c)
             run.chunk_wall_s.append(time.perf_counter() - t0)
         if progress is not None:
@@ -723,7 +723,7 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
                          cache_dir=cache_dir, devices=devices, dtype=dtype)
         full.computed_chunks, full.chunk_wall_s = run.computed_chunks, run.chunk_wall_s
         return full
-    merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    merged = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
     run.result = RolloutResult(
         accumulators={k[4:]: v for k, v in merged.items() if k.startswith("acc_")},
         **{k: merged[k] for k in _RESULT_ARRAYS}, duration=duration)

@@ -244,7 +244,7 @@ def plot_maps(res, scenario, out: Path) -> list[Path]:
     lim = max(float(np.max(np.abs(finite))) if finite.size else 1.0, 1e-9)
     for kind in ("verdict", "margin"):
         n_g, n_d = len(res.labels), len(lay.directions_deg)
-        fig, axes = plt.subplots(n_g, n_d, figsize=(4.2 * n_d + 1, 3.6 * n_g + 0.6),
+        fig, axes = plt.subplots(n_g, n_d, figsize=(max(4.2 * n_d + 1, 7.0), 3.6 * n_g + 0.8),
                                  squeeze=False, constrained_layout=True)
         for g in range(n_g):
             for d in range(n_d):
@@ -273,8 +273,8 @@ def plot_maps(res, scenario, out: Path) -> list[Path]:
                              label="smallest requirement margin (0 = threshold)")
         what = ("Section 4.1 verdict" if kind == "verdict"
                 else "smallest Section 4.1 margin")
-        fig.suptitle(f"Applicability map (cf. Table 3): {what}, "
-                     f"{res.run.result.duration:g} s manoeuvre")
+        fig.suptitle(f"Applicability map (cf. Table 3): {what}\n"
+                     f"{res.run.result.duration:g} s manoeuvre", fontsize=10)
         path = out / f"map_{kind}.png"
         fig.savefig(path, dpi=120)
         plt.close(fig)

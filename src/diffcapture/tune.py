@@ -712,7 +712,8 @@ def register(subparsers) -> None:
         "tune", help="tune the gains by gradient descent on Eq. 15 (+ requirement penalties)",
         description="Tunes the Impedance (and optionally base PD) gains with Adam on the "
                     "exact Eq. 15 cost plus smooth Section 4.1 penalties, by reverse-mode "
-                    "autodiff through the checkpointed rollout.")
+                    "autodiff through the checkpointed rollout. Runs in float32, or float64 "
+                    "when JAX_ENABLE_X64=1 is set in the environment.")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--start", action="append", default=[], metavar="FILE|table2:ROW|default",
                    help="a start: a gains TOML file (a tune or grid best.toml), a Table 2 "
@@ -840,6 +841,7 @@ def run(args) -> int:
         "target_initial_states": {k: np.asarray(getattr(ics, k)).tolist()
                                   for k in ("vx", "vy", "rate")},
         "duration_s": duration, "device": jax.devices()[0].device_kind,
+        "dtype": jnp.dtype(dtype).name,
         "compile_s": result.compile_s,
         "seconds_per_iteration": float(np.median(result.iteration_s)),
         "per_start": [{"best_iteration": int(result.best_iteration[j]),

@@ -1,0 +1,148 @@
+"""Figures of a capture (figures.py): poses from C MuJoCo kinematics, Figs. 5-10 labelled
+with units and thresholds, the GIF. Synthetic logs only: no rollout is compiled here."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import math  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from PIL import Image  # noqa: E402
+
+from diffcapture import figures  # noqa: E402
+from diffcapture.mjcf import target_initial_position  # noqa: E402
+from diffcapture.rollout import SIGNALS  # noqa: E402
+
+T = 41  # samples of the synthetic log, 0.05 s apart
+
+
+@pytest.fixture(scope="module")
+def log(bundle):
+    """A synthetic 2 s log: the base drifts and turns, the target moves and spins, the
+    contact forces decay through the 1 N threshold."""
+    time = 0.05 * np.arange(1, T + 1)
+    qpos = np.zeros((T, bundle.mj_model.nq))
+    lay = bundle.layout
+    qpos[:, lay.base_dofs[0]] = 0.01 * time
+    qpos[:, lay.base_dofs[2]] = math.radians(0.5) * np.sin(time)
+    qpos[:, lay.target_dofs[0]] = -0.05 * time
+    qpos[:, lay.target_dofs[2]] = math.radians(1.0) * time
+    signals = {name: np.zeros(T) for name in SIGNALS}
+    signals["contact_force_arm1"] = 20.0 * np.exp(-2 * time)
+    signals["contact_force_arm2"] = 8.0 * np.exp(-3 * time)
+    signals["base_displacement"] = 0.01 * time
+    signals["base_attitude"] = np.abs(qpos[:, lay.base_dofs[2]])
+    signals["target_speed"] = 0.05 * np.exp(-time)
+    signals["target_rate"] = math.radians(1.0) * np.exp(-time)
+    return time, qpos, signals
+
+
+def test_poses_at_initial_state_match_the_model_layout(bundle, scenario):
+    """At Q = 0: base at the origin, arms from their mounts to the endpoints the model
+    reports, target where mjcf places it, plates along +x beyond the endpoints."""
+    poses = figures.system_poses(bundle, np.zeros(1), np.zeros((1, bundle.mj_model.nq)))
+    tol = 1e-12
+    np.testing.assert_allclose(poses.base_xy[0], 0.0, atol=tol)
+    assert poses.arm_points.shape == (1, scenario.arms.n_arms, scenario.arms.n_links + 1, 2)
+    np.testing.assert_allclose(poses.arm_points[0, :, 0], np.array(scenario.arms.mount_points),
+                               atol=tol)
+    np.testing.assert_allclose(poses.arm_points[0, :, -1], bundle.layout.endpoint_initial_xy,
+                               atol=tol)
+    np.testing.assert_allclose(poses.target_xy[0], target_initial_position(scenario), atol=tol)
+    assert np.all(poses.plate_xy[0, :, 0] > poses.arm_points[0, :, -1, 0])
+
+
+def test_poses_follow_the_base_coordinates(bundle, log):
+    """Sliding the base by dx moves every arm point by dx; turning it turns the arms."""
+    time, qpos, _ = log
+    poses = figures.system_poses(bundle, time, qpos)
+    lay = bundle.layout
+    dx = qpos[:, lay.base_dofs[0]]
+    theta = qpos[:, lay.base_dofs[2]]
+    np.testing.assert_allclose(poses.base_xy[:, 0], dx, atol=1e-12)
+    np.testing.assert_allclose(poses.base_angle, theta, atol=1e-12)
+    np.testing.assert_allclose(poses.target_angle, qpos[:, lay.target_dofs[2]], atol=1e-12)
+    # The first joint of each arm is a point fixed on the base: rotate its mount point.
+    mount = np.array(bundle.scenario.arms.mount_points)
+    c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    expected = np.stack([dx[:, None] + c * mount[:, 0] - s * mount[:, 1],
+                         s * mount[:, 0] + c * mount[:, 1]], axis=-1)
+    np.testing.assert_allclose(poses.arm_points[:, :, 0], expected, atol=1e-12)
+
+
+def _has_hline(ax, y: float) -> bool:
+    return any(len(line.get_ydata()) == 2 and np.allclose(line.get_ydata(), [y, y])
+               for line in ax.get_lines())
+
+
+@pytest.mark.parametrize("name, number, ylabel, threshold", [
+    ("contact_force", 6, "contact force (N)", 1.0),
+    ("base_displacement", 7, "displacement (cm)", 5.0),
+    ("base_attitude", 8, "attitude (deg)", 2.0),
+    ("target_speed", 9, "speed (cm/s)", 0.5),
+    ("target_rate", 10, "angular rate (deg/s)", 0.05),
+])
+def test_time_histories_have_units_thresholds_and_figure_numbers(bundle, scenario, log, name,
+                                                                 number, ylabel, threshold):
+    time, qpos, signals = log
+    if name == "base_attitude":
+        fig = figures.plot_base_attitude(time, qpos[:, bundle.layout.base_dofs[2]], scenario)
+    else:
+        fig = getattr(figures, f"plot_{name}s" if name == "contact_force" else f"plot_{name}")(
+            time, signals, scenario)
+    assert isinstance(fig, Figure)
+    axes = fig.get_axes()
+    assert f"Fig. {number}." in axes[0].get_title()
+    assert axes[-1].get_xlabel() == "time (s)"
+    for ax in axes:
+        assert ax.get_ylabel() == ylabel
+        assert _has_hline(ax, threshold), f"{name}: no threshold line at {threshold}"
+        assert any(len(line.get_xdata()) == T for line in ax.get_lines())
+    if name == "base_attitude":
+        assert _has_hline(axes[0], -threshold)
+
+
+def test_contact_force_figure_marks_contact_loss_and_hold(scenario, log):
+    time, _, signals = log
+    fig = figures.plot_contact_forces(time, signals, scenario, contact_lost_at=[1.2, np.nan],
+                                      hold_from=1.5)
+    xs = [tuple(line.get_xdata()) for line in fig.get_axes()[0].get_lines()]
+    assert (1.2, 1.2) in xs and (1.5, 1.5) in xs
+    assert len(xs) == 2 + 1 + 2  # two arms, the threshold, one loss and the hold
+
+
+def test_sketch_draws_each_instant_in_its_own_panel(bundle, log):
+    time, qpos, _ = log
+    t0, q0 = figures.with_initial_pose(time, qpos)
+    assert t0[0] == 0.0 and np.all(q0[0] == 0.0) and len(t0) == T + 1
+    poses = figures.system_poses(bundle, t0, q0)
+    fig = figures.plot_system_sketch(bundle, poses, [0.0, 1.0, 2.0])
+    visible = [ax for ax in fig.get_axes() if ax.get_visible()]
+    assert [ax.get_title() for ax in visible] == ["t = 0.0 s", "t = 1.0 s", "t = 2.0 s"]
+    assert "Fig. 5." in fig.get_suptitle()
+    assert all(ax.get_xlabel() == "x (m)" for ax in visible)
+    assert visible[0].get_ylabel() == "y (m)"
+    # Base, target, plates and arms are drawn: 2 patches and 2 + 2 + 2 + 1 + 1 lines.
+    assert len(visible[0].patches) == 2
+    assert len(visible[0].get_lines()) == 8
+
+
+def test_gif_has_the_expected_frames_and_they_move(bundle, log, tmp_path):
+    time, qpos, signals = log
+    poses = figures.system_poses(bundle, *figures.with_initial_pose(time, qpos))
+    path = tmp_path / "capture.gif"
+    n = figures.write_capture_animation(bundle, poses, time, signals, path, max_frames=10)
+    stride = figures.animation_stride(len(poses), 10)
+    assert n == len(range(0, len(poses), stride)) + (0 if (len(poses) - 1) % stride == 0 else 1)
+    with Image.open(path) as im:
+        assert im.n_frames == n
+        first = np.asarray(im.convert("RGB"))
+        im.seek(n - 1)
+        last = np.asarray(im.convert("RGB"))
+    assert first.shape == last.shape and first.shape[0] > 200
+    assert np.mean(np.any(first != last, axis=-1)) > 1e-3  # the system (and cursor) moved
