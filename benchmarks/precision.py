@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import datetime
 import io
 import json
@@ -28,7 +29,7 @@ from pathlib import Path
 PRECISIONS = ("float64", "float32-highest", "float32-default")
 
 
-def quantities(duration: float, precision: str, chunk_steps: int) -> dict:
+def quantities(duration: float, precision: str, chunk_steps: int, dt: float | None) -> dict:
     """One rollout at `precision`; returns the Section 4.1 quantities (SI and degrees)."""
     import jax
     if precision == "float64":
@@ -43,6 +44,8 @@ def quantities(duration: float, precision: str, chunk_steps: int) -> dict:
 
     dtype = jnp.float64 if precision == "float64" else jnp.float32
     s = Scenario()
+    if dt:
+        s = s.replace(simulation=dataclasses.replace(s.simulation, dt=dt))
     bundle = build_model(s)
     rollout = Rollout(bundle, dtype=dtype, duration=duration, chunk_steps=chunk_steps)
     gains = jax.tree_util.tree_map(lambda x: x[None], make_gains(s, dtype=dtype))
@@ -69,7 +72,8 @@ def quantities(duration: float, precision: str, chunk_steps: int) -> dict:
     }
     dev = jax.devices()[0]
     return {"precision": precision, "device_kind": dev.device_kind,
-            "platform": dev.platform, "wall_s_including_compile": wall,
+            "platform": dev.platform, "dt": s.simulation.dt,
+            "wall_s_including_compile": wall,
             "diverged": bool(r.diverged[0]),
             "quantities": {k: float(v) for k, v in q.items()}}
 
@@ -78,6 +82,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--duration", type=float, default=60.0, help="simulated s")
     p.add_argument("--chunk-steps", type=int, default=2000)
+    p.add_argument("--dt", type=float, default=None, help="time step (s); default the "
+                   "scenario's")
     p.add_argument("--precisions", default="float64,float32-highest",
                    help="comma-separated, the first is the reference; from "
                         + ", ".join(PRECISIONS))
@@ -86,7 +92,8 @@ def main(argv=None):
     p.add_argument("--worker", choices=PRECISIONS, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
-        print("RESULT " + json.dumps(quantities(args.duration, args.worker, args.chunk_steps)))
+        print("RESULT " + json.dumps(quantities(args.duration, args.worker, args.chunk_steps,
+                                                     args.dt)))
         return
 
     runs = []
@@ -95,7 +102,8 @@ def main(argv=None):
             raise SystemExit(f"unknown precision {prec!r}: one of {', '.join(PRECISIONS)}")
         print(f"{prec}: {args.duration:g} s nominal rollout ...", flush=True)
         proc = subprocess.run([sys.executable, __file__, "--worker", prec, "--duration",
-                               str(args.duration), "--chunk-steps", str(args.chunk_steps)],
+                               str(args.duration), "--chunk-steps", str(args.chunk_steps)]
+                              + (["--dt", str(args.dt)] if args.dt else []),
                               capture_output=True, text=True, env=os.environ.copy())
         lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode or not lines:
@@ -117,12 +125,13 @@ def main(argv=None):
     result = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(
                   timespec="seconds"),
               "device_kind": runs[0]["device_kind"], "platform": runs[0]["platform"],
-              "duration_s": args.duration, "reference": runs[0]["precision"],
+              "duration_s": args.duration, "dt": runs[0]["dt"],
+              "reference": runs[0]["precision"],
               "runs": runs, "comparison": comparison}
     out = Path(args.out)
     if out.suffix != ".json":
         kind = result["device_kind"].replace(" ", "-").replace("/", "-")
-        out = out / f"precision-{kind}-{result['date'][:10]}.json"
+        out = out / f"precision-{kind}-{result['date'][:10]}-dt{result['dt'] * 1e3:g}ms.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2) + "\n")
 

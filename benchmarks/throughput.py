@@ -46,6 +46,9 @@ def parse_args(argv=None):
                    default="highest",
                    help="jax_default_matmul_precision for float32 (TF32 on Hopper at "
                         "'default')")
+    p.add_argument("--dt", type=float, default=None,
+                   help="time step (s); default the scenario's (the cost of a step hardly "
+                        "depends on it)")
     p.add_argument("--period-steps", type=int, default=1,
                    help="controller.period_steps: the controller runs every N steps")
     p.add_argument("--gradient-batches", default="",
@@ -140,12 +143,14 @@ def main(argv=None):
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = Scenario()
     s = s.replace(controller=dataclasses.replace(s.controller, period_steps=args.period_steps))
+    if args.dt:
+        s = s.replace(simulation=dataclasses.replace(s.simulation, dt=args.dt))
     bundle = build_model(s)
     dt = s.simulation.dt
     host = host_description(jax, mujoco)
     config = {"dtype": args.dtype,
               "matmul_precision": args.matmul_precision if args.dtype == "float32" else "n/a",
-              "controller_period_steps": args.period_steps, "steps": args.steps,
+              "controller_period_steps": args.period_steps, "dt": dt, "steps": args.steps,
               "repeats": args.repeats, "scenario": "default (paper controller, penalty "
               "contact, dt = %g s)" % dt}
     print(f"device {host['device_kind']} ({host['platform']}), {args.dtype}, matmul "

@@ -35,6 +35,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", default="runs/sensitivity")
     p.add_argument("--duration", type=float, default=None, help="s (default 60)")
+    p.add_argument("--chunk-steps", type=int, default=None,
+                   help="steps per checkpointed chunk (default: the scenario's)")
     p.add_argument("--map", nargs=2, type=int, metavar=("N", "M"), default=None)
     args = p.parse_args(argv)
 
@@ -47,8 +49,8 @@ def main(argv=None) -> int:
     gains = load_gains_toml(GRID_BEST, scenario) if GRID_BEST.exists() else make_gains(scenario)
     label = "grid's best set" if GRID_BEST.exists() else "scenario's gains"
     # No penalty: the gradient is that of J alone.
-    options = TuneOptions(iterations=1, duration=args.duration, tune_base_pd=True,
-                          penalty_weight=0.0, hold_weight=0.0)
+    options = TuneOptions(iterations=1, duration=args.duration, chunk_steps=args.chunk_steps,
+                          tune_base_pd=True, penalty_weight=0.0, hold_weight=0.0)
     tuner = Tuner(build_model(scenario), options)
     names = tuner.space.names
     starts = stack_gains([gains])

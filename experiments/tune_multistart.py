@@ -32,6 +32,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="runs/tune_multistart")
     p.add_argument("--sets", default="1,8,15,22,29,35", help="Table 2 set numbers")
     p.add_argument("--duration", type=float, default=None, help="s (default 60)")
+    p.add_argument("--chunk-steps", type=int, default=None,
+                   help="steps per checkpointed chunk (default: the scenario's)")
     p.add_argument("--iterations", type=int, default=40)
     p.add_argument("--lr", type=float, default=0.05)
     args = p.parse_args(argv)
@@ -40,7 +42,8 @@ def main(argv=None) -> int:
     sets = [int(x) for x in args.sets.split(",")]
     starts = stack_gains([table2_gains(k, scenario) for k in sets])
     options = TuneOptions(iterations=args.iterations, learning_rate=args.lr,
-                          duration=args.duration)
+                          duration=args.duration,
+                          chunk_steps=args.chunk_steps)
     tuner = Tuner(build_model(scenario), options)
     result = tuner.run(starts, TargetInitialState.from_scenario(scenario),
                        progress=lambda k, m: print(

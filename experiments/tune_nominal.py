@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--out", default="runs/tune_nominal")
     p.add_argument("--duration", type=float, default=None, help="s (default 60)")
+    p.add_argument("--chunk-steps", type=int, default=None,
+                   help="steps per checkpointed chunk (default: the scenario's)")
     p.add_argument("--iterations", type=int, default=40)
     p.add_argument("--lr", type=float, default=0.05)
     p.add_argument("--tune-base-pd", action="store_true")
@@ -41,7 +43,8 @@ def main(argv=None) -> int:
 
     scenario = Scenario()
     options = TuneOptions(iterations=args.iterations, learning_rate=args.lr,
-                          duration=args.duration, tune_base_pd=args.tune_base_pd)
+                          duration=args.duration, chunk_steps=args.chunk_steps,
+                          tune_base_pd=args.tune_base_pd)
     tuner = Tuner(build_model(scenario), options)
     starts = stack_gains([make_gains(scenario)])
     ic = TargetInitialState.from_scenario(scenario)

@@ -46,6 +46,8 @@ def main(argv=None) -> int:
     p.add_argument("--rates", default="0.5,1.5,3", help="deg/s")
     p.add_argument("--directions", default="180", help="deg (180: head-on)")
     p.add_argument("--duration", type=float, default=None, help="s (default 60)")
+    p.add_argument("--chunk-steps", type=int, default=None,
+                   help="steps per checkpointed chunk (default: the scenario's)")
     p.add_argument("--iterations", type=int, default=30)
     p.add_argument("--lr", type=float, default=0.05)
     p.add_argument("--no-map", action="store_true", help="skip the applicability maps")
@@ -58,7 +60,8 @@ def main(argv=None) -> int:
     ics = ic_grid(*[[float(x) for x in a.split(",")]
                     for a in (args.speeds, args.rates, args.directions)])
     options = TuneOptions(iterations=args.iterations, learning_rate=args.lr,
-                          duration=args.duration)
+                          duration=args.duration,
+                          chunk_steps=args.chunk_steps)
     tuner = Tuner(build_model(scenario), options)
     starts = stack_gains([grid_best])
     result = tuner.run(starts, ics, progress=lambda k, m: print(

@@ -9,6 +9,7 @@ module that needs them.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import jax
@@ -22,11 +23,18 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 import diffcapture  # noqa: E402  (after x64 is on; also silences MJX's import notice)
 from diffcapture.mjcf import build_model  # noqa: E402
+from diffcapture.rollout import simulate  # noqa: E402
 from diffcapture.scenario import Scenario, Target  # noqa: E402
 
 # A target this far from the plates is never touched within a few seconds, which makes
 # the arms move in free space (closed-loop and MJX-vs-C checks without contact).
 FREE_SPACE_GAP = 5.0  # m
+
+# A short horizon past first contact (2 mm closed at 5 cm/s: about 0.04 s), shared by
+# the rollout and gradient tests so that they reuse one compiled forward function. A
+# whole number of log samples (Simulation.log_every steps) at dt = 1 or 2 ms.
+SHORT_DURATION = 0.3  # s
+SHORT_CHUNK_STEPS = 50
 
 
 @pytest.fixture(scope="session")
@@ -50,3 +58,11 @@ def free_space_scenario(scenario) -> Scenario:
 @pytest.fixture(scope="session")
 def free_space_bundle(free_space_scenario):
     return build_model(free_space_scenario)
+
+
+@pytest.fixture(scope="session")
+def simulate_short(bundle):
+    """jit(simulate) of one environment of the default scenario over SHORT_DURATION:
+    (gains, ic) -> (Accumulators, SimState)."""
+    return jax.jit(functools.partial(simulate, bundle, duration=SHORT_DURATION,
+                                     chunk_steps=SHORT_CHUNK_STEPS))

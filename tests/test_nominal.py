@@ -24,7 +24,7 @@ from diffcapture.rollout import SIGNAL_INDEX, SIGNALS  # noqa: E402
 from diffcapture.scenario import ScenarioError, scenario_to_dict  # noqa: E402
 
 DURATION = 2.0
-LOG_EVERY = 50  # steps: 40 samples over 2 s at dt = 1 ms
+LOG_EVERY = 25  # steps: 40 samples over 2 s at the default dt = 2 ms
 
 
 # ---------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from diffcapture import tune as tune_module
 from diffcapture.cli import main as cli_main
 from diffcapture.control import make_gains, stack_gains
 from diffcapture.scenario import ScenarioError, load_scenario
@@ -176,18 +177,30 @@ def test_outputs_round_trip(run_result, tmp_path, scenario):
     assert (tmp_path / "J.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_cli_tune_writes_every_file(tmp_path, monkeypatch):
-    # Same shapes and options as `tuner`: the compiled step comes from the persistent cache.
-    monkeypatch.chdir(tmp_path)
+def test_cli_tune_writes_every_file(tmp_path, monkeypatch, tuner):
+    # The command must build exactly the options of `tuner`; it then gets `tuner` itself,
+    # whose compiled step has the same shapes (2 starts, 1 state), instead of a new compile.
+    built = []
+
+    def same_tuner(bundle, options, **kwargs):
+        built.append(options)
+        return tuner
+
+    monkeypatch.setattr(tune_module, "Tuner", same_tuner)
+    monkeypatch.chdir(tmp_path)  # no runs/grid/best.toml here: start from the defaults
     out = tmp_path / "tune"
     rc = cli_main(["tune", "--out", str(out), "--duration", str(DURATION), "--chunk-steps",
-                   "50", "--tune-base-pd", "--starts", "2", "--iterations", "2"])
-    assert rc == 0
+                   "50", "--tune-base-pd", "--starts", "2", "--iterations",
+                   str(OPTIONS.iterations), "--lr", str(OPTIONS.learning_rate)])
+    assert rc == 0 and built == [OPTIONS]
     for name in ("history.csv", "best.toml", "summary.json", "J_vs_iteration.png"):
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["best"]["J"] <= summary["best"]["initial_J"]
+    assert summary["best"]["loss"] < summary["best"]["initial_loss"]
+    assert summary["tuned_parameters"][-1] == "kd_R" and len(summary["per_start"]) == 2
     assert set(tomllib.loads((out / "best.toml").read_text())) == {"impedance", "base_pd"}
+    lines = (out / "history.csv").read_text().splitlines()
+    assert len(lines) == 1 + 2 * OPTIONS.iterations
 
 
 # ---------------------------------------------------------------------------------------

@@ -346,6 +346,10 @@ class Rollout:
         state = self._init(ics)
         acc = jax.vmap(lambda _: initial_accumulators(self.bundle.scenario.arms.n_arms,
                                                       self.dtype))(jnp.arange(batch))
+        # MJX commits its data to a device, so the chunk's outputs are committed; an
+        # uncommitted first carry would make the second chunk compile again.
+        device = next(iter(self._template.qpos.devices()))
+        state, acc = jax.device_put((state, acc), device)
         logs = []
         total = jnp.asarray(self.total_steps, jnp.int32)
         for c in range(self.n_chunks):

@@ -290,7 +290,7 @@ def make_step(objective: Callable, optimizer: optax.GradientTransformation) -> C
 
     def step(params, opt_state, fixed, ics, active):
         (loss, aux), grads = value_and_grad(params, fixed, ics)
-        grad_norm = jax.vmap(optax.global_norm)(grads)
+        grad_norm = jax.vmap(optax.tree.norm)(grads)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & ~aux["diverged"]
         ok = active & finite
         grads_ok = _select(ok, grads, jax.tree_util.tree_map(jnp.zeros_like, grads))
@@ -860,6 +860,7 @@ def run(args) -> int:
     first = result.metrics_at(i, 0)
     summary["best"] = best
     summary["best"]["initial_J"] = first["J"]
+    summary["best"]["initial_loss"] = first["loss"]
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     comment = (f"Gains tuned by `diffcapture tune` (start {i}, iteration {best['iteration']}).\n"
                f"J = {best['J']:.6g} (from {first['J']:.6g}), penalty = {best['penalty']:.6g}, "

@@ -1,0 +1,166 @@
+"""The batched rollout: vmap equals a loop, no recompilation for new values, a diverging
+environment is isolated, logs are decimated, chunking does not change results.
+
+All over conftest.SHORT_DURATION (0.3 s, through first contact) of the default scenario
+with a batch of three different gain sets and target initial states. Results that should
+be the same computation in a different arrangement (batched or not, other chunk sizes,
+with or without logs) are compared at ROUNDING_RTOL of each quantity's largest value:
+float64, a few hundred steps through an impact whose stiff contact amplifies rounding.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.monitoring
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import SHORT_DURATION
+from diffcapture.control import make_gains, stack_gains
+from diffcapture.rollout import Rollout, TargetInitialState
+
+ROUNDING_RTOL = 1e-9
+ACC_FIELDS = ("peak", "integral", "last_exceed", "excess", "final", "first_contact",
+              "last_contact")
+
+
+def _gain_sets(scenario):
+    return [
+        make_gains(scenario),
+        make_gains(scenario, impedance=dict(m_T=20.0, c_T=300.0, k_T=1.0, m_R=50.0,
+                                            c_R=3000.0, k_R=2.0),
+                   base_pd=dict(kp_T=0.5, kd_T=1.5)),
+        make_gains(scenario, impedance=dict(m_T=5.0, c_T=[800.0, 600.0], k_T=0.2),
+                   base_pd=dict(kp_R=2.0, kd_R=3.0)),
+    ]
+
+
+# Absurd gains: a hundred-microgram apparent mass with huge damping commands accelerations
+# that leave physics within a few steps of the first contact.
+ABSURD = dict(m_T=1e-6, c_T=1e9, k_T=1e9, m_R=1e-6, c_R=1e9, k_R=1e9)
+
+
+def _ics():
+    return TargetInitialState.from_speed_rate(jnp.array([5.0, 3.0, 7.0]),
+                                              jnp.array([1.0, -0.5, 2.0]),
+                                              jnp.array([180.0, 170.0, 190.0]))
+
+
+def _element(tree, i):
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def _assert_acc_close(a: dict, b: dict, rtol=ROUNDING_RTOL):
+    """Accumulators equal to rtol of each signal's largest magnitude (over the batch)."""
+    for k in ACC_FIELDS:
+        scale = np.abs(np.reshape(b[k], (-1, b[k].shape[-1]))).max(axis=0)
+        err = np.abs(a[k] - b[k])
+        assert np.all(err <= rtol * scale), (k, err.max(axis=tuple(range(err.ndim - 1))),
+                                             scale)
+
+
+class CompileCounter:
+    """Counts JAX tracing/compilation events while active (persistent-cache hits too)."""
+
+    def __init__(self):
+        self.events = []
+        self.active = False
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+
+    def _listen(self, name, _duration, **_kw):
+        if self.active and "compile" in name:
+            self.events.append(name)
+
+    def __enter__(self):
+        self.events.clear()
+        self.active = True
+        return self
+
+    def __exit__(self, *exc):
+        self.active = False
+
+
+@pytest.fixture(scope="module")
+def counter():
+    return CompileCounter()
+
+
+@pytest.fixture(scope="module")
+def runs(scenario, bundle, counter):
+    """The batched runs every test here reads (each compiled function built once)."""
+    sets = _gain_sets(scenario)
+    ics = _ics()
+    plain = Rollout(bundle, duration=SHORT_DURATION)  # one chunk
+    first = plain(stack_gains(sets), ics)
+    with counter:
+        absurd = make_gains(scenario, impedance=ABSURD)
+        second = plain(stack_gains([sets[0], absurd, sets[2]]), ics)
+    second_events = list(counter.events)
+    logged = Rollout(bundle, duration=SHORT_DURATION, chunk_steps=100, log=True)
+    with_log = logged(stack_gains(sets), ics)
+    return dict(sets=sets, ics=ics, plain=plain, first=first, second=second,
+                second_events=second_events, with_log=with_log, logged=logged)
+
+
+def test_vmap_equals_loop(runs, simulate_short):
+    """Each batch element of the vmapped Rollout is what a single-environment call of
+    rollout.simulate gives for it (which also chunks differently: SHORT_CHUNK_STEPS
+    against one chunk for the whole run)."""
+    first = runs["first"]
+    for i, gains in enumerate(runs["sets"]):
+        acc, state = jax.device_get(simulate_short(gains, _element(runs["ics"], i)))
+        single = {k: np.asarray(getattr(acc, k)) for k in ACC_FIELDS}
+        _assert_acc_close({k: v[i] for k, v in first.accumulators.items()}, single)
+        np.testing.assert_allclose(first.final_qpos[i], state.qpos, rtol=ROUNDING_RTOL,
+                                   atol=1e-12)
+        np.testing.assert_allclose(first.final_qvel[i], state.qvel, rtol=ROUNDING_RTOL,
+                                   atol=1e-12)
+    # The three environments really differ, and all touched the target.
+    assert np.ptp(first.final_qvel[:, -3]) > 1e-3
+    assert np.all(first.accumulators["first_contact"] > 0)
+
+
+def test_second_call_does_not_recompile(runs):
+    assert runs["second_events"] == []
+    assert runs["plain"]._chunk._cache_size() == 1
+
+
+def test_diverging_element_is_flagged_and_isolated(runs):
+    first, second = runs["first"], runs["second"]
+    assert not first.diverged.any()
+    assert second.diverged.tolist() == [False, True, False]
+    assert 0.0 < second.diverged_at[1] < SHORT_DURATION
+    assert np.all(np.isfinite(second.final_qpos[1]))  # frozen at its last finite state
+    for i in (0, 2):
+        _assert_acc_close({k: v[i] for k, v in second.accumulators.items()},
+                          {k: v[i] for k, v in first.accumulators.items()}, rtol=0.0)
+        np.testing.assert_array_equal(second.final_qpos[i], first.final_qpos[i])
+
+
+def test_logs_present_and_decimated(runs, scenario, bundle):
+    log = runs["with_log"].log
+    assert runs["first"].log is None
+    every = scenario.simulation.log_every
+    steps = int(round(SHORT_DURATION / scenario.simulation.dt))
+    assert steps % every == 0  # so that the last sample is the final state
+    n = steps // every
+    assert log["signals"].shape == (3, n, 12)
+    assert log["qpos"].shape == (3, n, bundle.mj_model.nq)
+    assert log["ctrl"].shape == (3, n, bundle.mj_model.nu)
+    np.testing.assert_allclose(log["time"][0], every * scenario.simulation.dt
+                               * np.arange(1, n + 1), rtol=1e-12)
+    res = runs["with_log"]
+    np.testing.assert_allclose(log["qpos"][:, -1], res.final_qpos, rtol=0, atol=0)
+    np.testing.assert_allclose(log["signals"][:, -1], res.accumulators["final"], rtol=0,
+                               atol=0)
+    assert np.all(log["signals"].max(axis=1) <= res.accumulators["peak"])
+
+
+def test_chunking_and_logging_do_not_change_results(runs):
+    """chunk_steps 100 with logs (the last chunk partly past the end) against one chunk
+    for the whole run without."""
+    assert runs["logged"].n_chunks >= 2 and runs["plain"].n_chunks == 1
+    _assert_acc_close(runs["with_log"].accumulators, runs["first"].accumulators)
+    np.testing.assert_allclose(runs["with_log"].final_qvel, runs["first"].final_qvel,
+                               rtol=ROUNDING_RTOL, atol=1e-12)
