@@ -254,18 +254,22 @@ def run_loop(nm: NumpyModel, n_steps: int, gains: dict | None = None,
             "final_qpos": d.qpos.tolist()}
 
 
-def _scenario(period_steps: int) -> Scenario:
+def _scenario(period_steps: int, dt: float | None) -> Scenario:
     s = Scenario()
-    return s.replace(controller=dataclasses.replace(s.controller, period_steps=period_steps))
+    s = s.replace(controller=dataclasses.replace(s.controller, period_steps=period_steps))
+    if dt:
+        s = s.replace(simulation=dataclasses.replace(s.simulation, dt=dt))
+    return s
 
 
 def _worker(args):
-    n_steps, period_steps = args
+    n_steps, period_steps, dt = args
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
-    return run_loop(build_numpy_model(_scenario(period_steps)), n_steps)
+    return run_loop(build_numpy_model(_scenario(period_steps, dt)), n_steps)
 
 
-def measure_baseline(n_steps: int, procs: int = 0, period_steps: int = 1) -> dict:
+def measure_baseline(n_steps: int, procs: int = 0, period_steps: int = 1,
+                     dt: float | None = None) -> dict:
     """Steps/s on one core and over `procs` processes (0: every CPU), one env each.
 
     Worker processes are spawned (not forked), so a parent holding an accelerator
@@ -274,18 +278,19 @@ def measure_baseline(n_steps: int, procs: int = 0, period_steps: int = 1) -> dic
     procs = procs or n_cpu
     ctx = mp.get_context("spawn")
     with ctx.Pool(1) as pool:
-        single = pool.map(_worker, [(n_steps, period_steps)])[0]
+        single = pool.map(_worker, [(n_steps, period_steps, dt)])[0]
     t0 = time.perf_counter()
     with ctx.Pool(procs) as pool:
         # The pool's start-up (spawn, imports) is excluded: each worker times its own loop,
         # and the aggregate rate is the sum of the per-process rates.
-        many = pool.map(_worker, [(n_steps, period_steps)] * procs)
+        many = pool.map(_worker, [(n_steps, period_steps, dt)] * procs)
     outer = time.perf_counter() - t0
     rates = [r["steps_per_s"] for r in many]
     return {
         "workload": "default scenario, paper controller, penalty contact, from the nominal "
                     "initial state",
         "controller_period_steps": period_steps,
+        "dt": _scenario(period_steps, dt).simulation.dt,
         "steps_per_process": n_steps,
         "single_process_steps_per_s": single["steps_per_s"],
         "all_cores": {"processes": procs, "cpu_count": n_cpu,

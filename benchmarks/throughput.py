@@ -120,7 +120,7 @@ def main(argv=None):
         print(f"baseline: numpy controller + C MuJoCo, {args.baseline_steps} steps a process",
               flush=True)
         baseline = numpy_baseline.measure_baseline(args.baseline_steps, args.baseline_procs,
-                                                   args.period_steps)
+                                                   args.period_steps, args.dt)
         print(f"  one core {baseline['single_process_steps_per_s']:.0f} steps/s, "
               f"{baseline['all_cores']['processes']} processes "
               f"{baseline['all_cores']['aggregate_steps_per_s']:.0f} steps/s", flush=True)

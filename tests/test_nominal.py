@@ -207,7 +207,7 @@ def test_trajectory_holds_every_signal_sampled_to_the_end(run, scenario, bundle)
     assert z["ctrl"].shape == (n, bundle.mj_model.nu)
     np.testing.assert_allclose(z["signal_time"], z["time"] - scenario.simulation.dt, atol=1e-12)
     # Signals are taken one step before the logged Q: the base displacement from qpos
-    # agrees to within one step of base motion (< 10 cm/s * 1 ms).
+    # agrees to within one step of base motion (< 5 cm/s * 2 ms).
     bx, by, _ = bundle.layout.base_dofs
     disp = np.hypot(z["qpos"][:, bx], z["qpos"][:, by])
     np.testing.assert_allclose(z["base_displacement"], disp, rtol=0, atol=1e-4)

@@ -92,7 +92,9 @@ def runs(scenario, bundle, counter):
     sets = _gain_sets(scenario)
     ics = _ics()
     plain = Rollout(bundle, duration=SHORT_DURATION)  # one chunk
-    first = plain(stack_gains(sets), ics)
+    with counter:
+        first = plain(stack_gains(sets), ics)
+    first_events = list(counter.events)
     with counter:
         absurd = make_gains(scenario, impedance=ABSURD)
         second = plain(stack_gains([sets[0], absurd, sets[2]]), ics)
@@ -100,7 +102,7 @@ def runs(scenario, bundle, counter):
     logged = Rollout(bundle, duration=SHORT_DURATION, chunk_steps=100, log=True)
     with_log = logged(stack_gains(sets), ics)
     return dict(sets=sets, ics=ics, plain=plain, first=first, second=second,
-                second_events=second_events, with_log=with_log, logged=logged)
+                first_events=first_events, second_events=second_events, with_log=with_log, logged=logged)
 
 
 def test_vmap_equals_loop(runs, simulate_short):
@@ -122,6 +124,7 @@ def test_vmap_equals_loop(runs, simulate_short):
 
 
 def test_second_call_does_not_recompile(runs):
+    assert runs["first_events"]  # the counter does see the first call's compilations
     assert runs["second_events"] == []
     assert runs["plain"]._chunk._cache_size() == 1
 

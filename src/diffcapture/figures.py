@@ -242,14 +242,15 @@ def plot_system_sketch(bundle: ModelBundle, poses: SystemPoses,
 
 
 def _threshold(ax, value: float, label: str, *, both_signs: bool = False) -> None:
-    ax.axhline(value, color=THRESHOLD_COLOUR, ls="--", lw=1.2, label=label)
+    # Under the signal (zorder 1.5 < 2), so a signal that settles on it stays visible.
+    ax.axhline(value, color=THRESHOLD_COLOUR, ls="--", lw=1.2, label=label, zorder=1.5)
     if both_signs:
-        ax.axhline(-value, color=THRESHOLD_COLOUR, ls="--", lw=1.2)
+        ax.axhline(-value, color=THRESHOLD_COLOUR, ls="--", lw=1.2, zorder=1.5)
 
 
-def _marker(ax, t: float | None, label: str, ls: str = ":") -> None:
+def _marker(ax, t: float | None, label: str, ls=":", color: str = MARKER_COLOUR) -> None:
     if t is not None and np.isfinite(t):
-        ax.axvline(t, color=MARKER_COLOUR, ls=ls, lw=1.0, label=label)
+        ax.axvline(t, color=color, ls=ls, lw=1.0, label=label)
 
 
 def _time_figure(zoom: bool) -> tuple[Figure, list]:
@@ -273,7 +274,7 @@ def _finish(fig: Figure, axes: list, title: str, ylabel: str, threshold: float,
     axes[0].set_title(title)
     axes[0].legend(loc="upper right", fontsize=8)
     if zoom:
-        axes[1].set_ylim(0.0, 4.0 * threshold)
+        axes[1].set_ylim(0.0, 2.0 * threshold)
         axes[1].set_title("detail near the threshold", fontsize=9)
     lo, hi = axes[0].get_ylim()
     axes[0].set_ylim(0.0, max(hi, 1.15 * threshold))  # magnitudes; Fig. 8 resets it
@@ -294,7 +295,8 @@ def plot_contact_forces(time: np.ndarray, signals: Mapping[str, np.ndarray], sce
                     lw=1.0, label=f"arm {k + 1}")
         _threshold(ax, thr, f"requirement 1: {thr:g} N")
         for k, t in enumerate(contact_lost_at if contact_lost_at is not None else []):
-            _marker(ax, t, f"arm {k + 1} loses contact ({t:.1f} s)", ls=(0, (1, 2 + 2 * k)))
+            _marker(ax, t, f"arm {k + 1} loses contact ({t:.1f} s)", ls=":",
+                    color=ARM_COLOURS[k % 2])
         _marker(ax, hold_from, f"requirements 1 and 4 hold from {hold_from:.1f} s"
                 if hold_from is not None and np.isfinite(hold_from) else "", ls="-.")
     return _finish(fig, axes, f"Fig. {paper_figure}. Contact force magnitude on the plates "

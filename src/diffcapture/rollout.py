@@ -13,12 +13,14 @@ is frozen at its last finite state and flagged, so it cannot poison anything els
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from diffcapture import contact as contact_law
@@ -313,11 +315,13 @@ class Rollout:
     `Rollout(bundle)(gains, ics)` runs every (gains[i], ics[i]) for the scenario's
     duration in chunks of `simulation.chunk_steps` steps, reporting progress to
     `progress(done_steps, total_steps)` between chunks. Arrays of the same shapes reuse
-    the compiled chunk.
+    the compiled chunk. With `mesh` (a one-axis mesh named "batch"), the batch is sharded
+    over its devices with NamedSharding; the batch size must be a multiple of its size.
     """
 
     def __init__(self, bundle: ModelBundle, *, dtype=None, log: bool = False,
-                 chunk_steps: int | None = None, duration: float | None = None):
+                 chunk_steps: int | None = None, duration: float | None = None,
+                 mesh: jax.sharding.Mesh | None = None):
         self.bundle = bundle
         s = bundle.scenario
         self.dtype = dtype or jnp.result_type(float)
@@ -332,24 +336,56 @@ class Rollout:
             chunk = max(step, (chunk // step) * step)
         self.chunk_steps = chunk
         self.n_chunks = -(-self.total_steps // chunk)
-        body = chunk_body(bundle, chunk, self.log_every)
-        self._chunk = jax.jit(jax.vmap(body, in_axes=(0, 0, 0, None, None, None)))
+        self.mesh = mesh
+        body = jax.vmap(chunk_body(bundle, chunk, self.log_every),
+                        in_axes=(0, 0, 0, None, None, None))
+        n_arms, dt = s.arms.n_arms, self.dtype
+
+        def start(ics):
+            state = jax.vmap(lambda ic: initial_state(bundle, ic, dt))(ics)
+            acc = jax.vmap(lambda _: initial_accumulators(n_arms, dt))(ics.vx)
+            return state, acc
+
+        if mesh is None:
+            self._chunk = jax.jit(body)
+            self._start = jax.jit(start)
+        else:
+            # Batch axis split over the mesh's "batch" axis; model template and thresholds
+            # replicated. Devices exchange nothing until results come back to the host.
+            batch = NamedSharding(mesh, PartitionSpec("batch"))
+            replicated = NamedSharding(mesh, PartitionSpec())
+            self._chunk = jax.jit(body, in_shardings=(batch, batch, batch, replicated,
+                                                      replicated, replicated),
+                                  out_shardings=batch)
+            self._start = jax.jit(start, in_shardings=batch, out_shardings=batch)
         self._template = make_template(bundle, self.dtype)
         self._thresholds = signal_thresholds(s, self.dtype)
-        self._init = jax.jit(jax.vmap(lambda ic: initial_state(bundle, ic, self.dtype)))
+
+    def seconds_per_step(self, gains: Gains, ics: TargetInitialState) -> float:
+        """Wall time of one step of this batch, from a second run of one chunk (the
+        first compiles, and the compiled chunk is then reused by the real run)."""
+        cast = lambda x: np.asarray(x, self.dtype)  # noqa: E731
+        gains, ics = jax.tree_util.tree_map(cast, gains), jax.tree_util.tree_map(cast, ics)
+        state, acc = self._start(ics)
+        args = (gains, state, acc, self._template, self._thresholds,
+                jnp.asarray(self.total_steps, jnp.int32))
+        jax.block_until_ready(self._chunk(*args))
+        t0 = time.perf_counter()
+        jax.block_until_ready(self._chunk(*args))
+        return (time.perf_counter() - t0) / self.chunk_steps
 
     def __call__(self, gains: Gains, ics: TargetInitialState,
                  progress: Callable[[int, int], None] | None = None) -> RolloutResult:
-        gains = jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), gains)
-        ics = jax.tree_util.tree_map(lambda x: jnp.asarray(x, self.dtype), ics)
-        batch = ics.vx.shape[0]
-        state = self._init(ics)
-        acc = jax.vmap(lambda _: initial_accumulators(self.bundle.scenario.arms.n_arms,
-                                                      self.dtype))(jnp.arange(batch))
-        # MJX commits its data to a device, so the chunk's outputs are committed; an
-        # uncommitted first carry would make the second chunk compile again.
-        device = next(iter(self._template.qpos.devices()))
-        state, acc = jax.device_put((state, acc), device)
+        cast = (lambda x: jnp.asarray(x, self.dtype)) if self.mesh is None else \
+            (lambda x: np.asarray(x, self.dtype))
+        gains = jax.tree_util.tree_map(cast, gains)
+        ics = jax.tree_util.tree_map(cast, ics)
+        state, acc = self._start(ics)
+        if self.mesh is None:
+            # MJX commits its data to a device, so the chunk's outputs are committed; an
+            # uncommitted first carry would make the second chunk compile again.
+            device = next(iter(self._template.qpos.devices()))
+            state, acc = jax.device_put((state, acc), device)
         logs = []
         total = jnp.asarray(self.total_steps, jnp.int32)
         for c in range(self.n_chunks):

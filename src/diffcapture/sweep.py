@@ -32,16 +32,13 @@ from typing import Any, Callable, Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from diffcapture.control import (BASE_PD_FIELDS, IMPEDANCE_FIELDS, BasePDGains, Gains,
                                  ImpedanceGains)
 from diffcapture.evaluation import Evaluation, evaluate
 from diffcapture.mjcf import build_model
 from diffcapture.requirements import REQUIREMENTS
-from diffcapture.rollout import (Rollout, RolloutResult, TargetInitialState, chunk_body,
-                                 initial_accumulators, initial_state, make_template,
-                                 signal_thresholds)
+from diffcapture.rollout import Rollout, RolloutResult, TargetInitialState
 from diffcapture.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_to_dict
 
 GAIN_COLUMNS = IMPEDANCE_FIELDS + BASE_PD_FIELDS
@@ -488,83 +485,13 @@ def batch_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh
                          axis_types=(jax.sharding.AxisType.Auto,))
 
 
-class ShardedRollout:
-    """`Rollout`'s chunk loop with the batch axis sharded over a one-axis mesh.
-
-    The same per-environment chunk (`rollout.chunk_body`) under `jit` with explicit
-    `NamedSharding`s: gains, states and accumulators split along the batch axis, the
-    model template and thresholds replicated. Each device runs its slice of the batch;
-    nothing is exchanged between devices until the results come back to the host.
-    """
-
-    def __init__(self, scenario: Scenario, duration: float, dtype, mesh: jax.sharding.Mesh):
-        bundle = build_model(scenario)
-        plain = Rollout(bundle, duration=duration, dtype=dtype)  # its time-chunk layout
-        self.dtype = plain.dtype
-        self.duration = plain.duration
-        self.total_steps = plain.total_steps
-        self.chunk_steps = plain.chunk_steps
-        self.n_chunks = plain.n_chunks
-        batch = NamedSharding(mesh, PartitionSpec("batch"))
-        replicated = NamedSharding(mesh, PartitionSpec())
-        body = chunk_body(bundle, self.chunk_steps, None)
-        self._chunk = jax.jit(jax.vmap(body, in_axes=(0, 0, 0, None, None, None)),
-                              in_shardings=(batch, batch, batch, replicated, replicated,
-                                            replicated),
-                              out_shardings=batch)
-        n_arms = scenario.arms.n_arms
-        dt = self.dtype
-
-        def start(ics):
-            state = jax.vmap(lambda ic: initial_state(bundle, ic, dt))(ics)
-            acc = jax.vmap(lambda _: initial_accumulators(n_arms, dt))(ics.vx)
-            return state, acc
-
-        self._start = jax.jit(start, in_shardings=batch, out_shardings=batch)
-        self._cast = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x, dt), tree)
-        self._template = make_template(bundle, self.dtype)
-        self._thresholds = signal_thresholds(scenario, self.dtype)
-
-    def seconds_per_step(self, gains: Gains, ics: TargetInitialState) -> float:
-        """Wall time of one step of this batch: a second run of the first time-chunk (the
-        first compiles)."""
-        gains, ics = self._cast(gains), self._cast(ics)
-        state, acc = self._start(ics)
-        total = jnp.asarray(self.total_steps, jnp.int32)
-        args = (gains, state, acc, self._template, self._thresholds, total)
-        jax.block_until_ready(self._chunk(*args))
-        t0 = time.perf_counter()
-        jax.block_until_ready(self._chunk(*args))
-        return (time.perf_counter() - t0) / self.chunk_steps
-
-    def __call__(self, gains: Gains, ics: TargetInitialState,
-                 progress: Callable[[int, int], None] | None = None) -> RolloutResult:
-        gains, ics = self._cast(gains), self._cast(ics)
-        state, acc = self._start(ics)
-        total = jnp.asarray(self.total_steps, jnp.int32)
-        for c in range(self.n_chunks):
-            state, acc, _ = self._chunk(gains, state, acc, self._template, self._thresholds,
-                                        total)
-            if progress is not None:
-                jax.block_until_ready(state.qpos)
-                progress(min((c + 1) * self.chunk_steps, self.total_steps), self.total_steps)
-        acc, state = jax.device_get((acc, state))
-        return RolloutResult(
-            accumulators={k: np.asarray(getattr(acc, k)) for k in _ACCUMULATOR_FIELDS},
-            diverged=np.asarray(state.diverged), diverged_at=np.asarray(state.diverged_at),
-            final_qpos=np.asarray(state.qpos), final_qvel=np.asarray(state.qvel),
-            duration=self.duration)
-
-
-_ACCUMULATOR_FIELDS = ("peak", "integral", "last_exceed", "excess", "final",
-                       "first_contact", "last_contact")
-
-
 @functools.lru_cache(maxsize=4)
 def _rollout(scenario: Scenario, duration: float, dtype_name: str,
-             devices: tuple) -> ShardedRollout:
-    """One compiled rollout per (scenario, duration, dtype, devices), shared by sweeps."""
-    return ShardedRollout(scenario, duration, jnp.dtype(dtype_name), batch_mesh(devices))
+             devices: tuple) -> Rollout:
+    """One compiled rollout per (scenario, duration, dtype, devices), shared by sweeps,
+    its batch sharded over the devices."""
+    return Rollout(build_model(scenario), duration=duration, dtype=jnp.dtype(dtype_name),
+                   mesh=batch_mesh(devices))
 
 
 def _digest(tree) -> str:
