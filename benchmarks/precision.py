@@ -39,7 +39,7 @@ def quantities(duration: float, precision: str, chunk_steps: int, dt: float | No
     import jax.numpy as jnp
     with contextlib.redirect_stdout(io.StringIO()):
         from diffcapture import Rollout, TargetInitialState, build_model, make_gains
-        from diffcapture.scenario import Scenario
+        from diffcapture.scenario import Scenario, scenario_to_dict
     from diffcapture.rollout import SIGNAL_INDEX
 
     dtype = jnp.float64 if precision == "float64" else jnp.float32
@@ -74,7 +74,7 @@ def quantities(duration: float, precision: str, chunk_steps: int, dt: float | No
     return {"precision": precision, "device_kind": dev.device_kind,
             "platform": dev.platform, "dt": s.simulation.dt,
             "wall_s_including_compile": wall,
-            "diverged": bool(r.diverged[0]),
+            "diverged": bool(r.diverged[0]), "scenario": scenario_to_dict(s),
             "quantities": {k: float(v) for k, v in q.items()}}
 
 

@@ -138,7 +138,7 @@ def main(argv=None):
     from diffcapture import Rollout, TargetInitialState, build_model, make_gains, simulate
     from diffcapture import contact as contact_law
     from diffcapture.rollout import initial_state, make_template, physics_step
-    from diffcapture.scenario import Scenario
+    from diffcapture.scenario import Scenario, scenario_to_dict
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = Scenario()
@@ -254,7 +254,8 @@ def main(argv=None):
             print(f"  variant {name:8s} batch {batch:6d}: {row['env_steps_per_s']:12.0f} "
                   f"env-steps/s, {row['step_latency_ms']:.3f} ms a step", flush=True)
 
-    run_record = {"config": config, "forward": forward, "gradient": gradient,
+    run_record = {"config": config, "scenario_values": scenario_to_dict(s),
+                  "forward": forward, "gradient": gradient,
                   "variants": variants}
     out_path = Path(args.out)
     if out_path.suffix != ".json":

@@ -50,7 +50,7 @@ def run(law: str, duration: float) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--out", default="out/contact_laws")
+    ap.add_argument("--out", default="runs/contact_laws")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     rows = [run(law, args.duration) for law in ("penalty", "mjx")]

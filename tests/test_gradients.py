@@ -107,7 +107,8 @@ def test_gradient_matches_central_differences(problem, gradient):
     assert np.all(err <= FD_RTOL * np.abs(fd) + FD_ATOL * np.abs(fd).max()), err / np.abs(fd)
 
 
-def test_checkpointed_and_plain_gradients_agree(problem, gradient):
+@pytest.mark.slow  # a second reverse-mode compile (minutes on 2 cores); the FD check above
+def test_checkpointed_and_plain_gradients_agree(problem, gradient):  # stays in the default run
     plain = jax.jit(jax.grad(functools.partial(problem["loss"], checkpoint=False)))
     g_plain = np.asarray(plain(problem["theta0"]))
     np.testing.assert_allclose(gradient[1], g_plain, rtol=CHECKPOINT_RTOL,

@@ -485,15 +485,19 @@ def write_figures(out: str | Path, bundle: ModelBundle, time: np.ndarray, qpos: 
     n = first_figure
     figures = {
         "sketch": plot_system_sketch(bundle, poses, sketch_instants(float(t0[-1])),
-                              paper_figure=n, case=case),
-        "contact_force": plot_contact_forces(time, signals, s, contact_lost_at=contact_lost_at,
-                               hold_from=hold_from, paper_figure=n + 1, case=case),
-        "base_displacement": plot_base_displacement(time, signals, s, paper_figure=n + 2, case=case),
-        "base_attitude": plot_base_attitude(time, base_angle, s, paper_figure=n + 3, case=case),
-        "target_speed": plot_target_speed(time, signals, s, hold_from=hold_from, paper_figure=n + 4,
-                             case=case),
-        "target_rate": plot_target_rate(time, signals, s, hold_from=hold_from, paper_figure=n + 5,
-                             case=case),
+                                     paper_figure=n, case=case),
+        "contact_force": plot_contact_forces(time, signals, s,
+                                             contact_lost_at=contact_lost_at,
+                                             hold_from=hold_from, paper_figure=n + 1,
+                                             case=case),
+        "base_displacement": plot_base_displacement(time, signals, s, paper_figure=n + 2,
+                                                    case=case),
+        "base_attitude": plot_base_attitude(time, base_angle, s, paper_figure=n + 3,
+                                            case=case),
+        "target_speed": plot_target_speed(time, signals, s, hold_from=hold_from,
+                                          paper_figure=n + 4, case=case),
+        "target_rate": plot_target_rate(time, signals, s, hold_from=hold_from,
+                                        paper_figure=n + 5, case=case),
     }
     written = []
     for offset, name in enumerate(FIGURE_NAMES):

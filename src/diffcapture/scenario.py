@@ -169,14 +169,19 @@ class Contact:
     smoothed as mu F_n tanh(v_t / `friction_velocity`). Computed in JAX and applied as
     external forces, so it is differentiable and needs no constraint solver.
     - `stiffness` 1e6 N/m^1.5 with `exponent` 1.5 (Hertz-like): 0.2 mm of penetration
-      carries 3 N and the contact is 30x stiffer than the plate's own spring at 40 N, so
-      the spring-damper of Fig. 3, not the contact, sets how the impact is absorbed.
+      carries 3 N, and the nominal impact peak (about 36 N) 1.1 mm, where the contact's
+      local stiffness (5e4 N/m) is above the plate spring's 3e4 N/m; stiffer contacts need
+      a shorter time step for the 0.35 kg plate (rerun benchmarks/convergence.py).
     - `damping` 100 N s/m reached at `damping_depth` 0.1 mm: a weakly lossy impact.
-    - `friction` 0.1, `friction_velocity` 1 mm/s: metal on metal in vacuum, low.
+    - `friction` 0: Adams contacts have no friction unless one is defined, and the paper
+      gives none; with 0.1 the plates drag the spinning target's face sideways and leave
+      it three times faster at the end of the nominal case (docs/calibration.md).
+      `friction_velocity` 1 mm/s is the tanh smoothing once a coefficient is set.
 
     `law = "mjx"`: MuJoCo's own soft contact between the plate and target boxes, through
     explicit contact pairs, with `solref` and `solimp`, and `solver_iterations` fixed so
-    reverse-mode gradients work.
+    reverse-mode gradients work. `solref` 0.02 s keeps the contact time constant ten steps
+    long, as MuJoCo advises (at least two).
     """
 
     law: str = "penalty"
@@ -184,9 +189,9 @@ class Contact:
     exponent: float = 1.5
     damping: float = 100.0
     damping_depth: float = 1.0e-4
-    friction: float = 0.1
+    friction: float = 0.0
     friction_velocity: float = 1.0e-3
-    solref: tuple[float, float] = (0.005, 1.0)
+    solref: tuple[float, float] = (0.02, 1.0)
     solimp: tuple[float, float, float] = (0.9, 0.95, 0.001)
     solver_iterations: int = 1
 
@@ -195,16 +200,18 @@ class Contact:
 class BasePD:
     """Base PD gains (Eqs. 7-8). The paper takes them from its ref. [8] without values.
 
-    Chosen: K_pT = K_pR = 1 s^-2, K_dT = K_dR = 2 s^-1, a critically damped 1 rad/s
-    loop, slow beside the impact but fast enough to hold the base within centimetres while
-    the arms take the target's momentum (0.1 / 0.6 let the base drift 20 cm in an
-    independent run of the same law).
+    Chosen: K_pT = K_pR = 2.5 s^-2, K_dT = K_dR = 3.16 s^-1, a critically damped loop of
+    1.58 rad/s (a 4 s period), slow beside the impact and fast enough to keep the base of
+    the nominal case within a few centimetres and a degree while the arms take the
+    target's momentum. Calibrated on Table 2 only (docs/calibration.md); 1 / 2 left the
+    m_T = 100 rows at 2.9-3.0 deg of attitude and 0.1 / 0.6 let the base drift 20 cm in
+    an independent run of the same law.
     """
 
-    kp_T: float = 1.0
-    kp_R: float = 1.0
-    kd_T: float = 2.0
-    kd_R: float = 2.0
+    kp_T: float = 2.5
+    kp_R: float = 2.5
+    kd_T: float = 3.16
+    kd_R: float = 3.16
 
 
 @dataclass(frozen=True)
