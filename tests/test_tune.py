@@ -28,15 +28,15 @@ from diffcapture.tune import (GainSpace, TuneOptions, Tuner, _unflatten, gains_t
                               ic_samples, load_gains_toml, parse_start, perturbed_starts,
                               plot_history, table2_gains, write_history_csv)
 
-# 0.25 s: contact begins at about 0.03 s, so the horizon holds the impact and its first
-# rebound; 5 checkpointed chunks of 50 steps.
+# 0.25 s: contact begins at about 0.04 s, so the horizon holds the impact and its first
+# rebound, in checkpointed chunks of 50 steps (the last one partly masked).
 DURATION = 0.25
 OPTIONS = TuneOptions(iterations=4, learning_rate=0.05, duration=DURATION, chunk_steps=50,
                       tune_base_pd=True)
-# Central differences in log-gain space. Measured at the default gains on this horizon:
-# h = 1e-3 matches every component whose size is above 1e-6 of the largest to <= 1.3e-4
-# relative; k_R's gradient is 1e-7 of the largest (the rotational stiffness hardly acts in
-# 0.25 s) and below what differences resolve here, so it gets the absolute floor.
+# Central differences in log-gain space. Measured at the default gains on this horizon
+# (dt = 2 ms): h = 1e-3 matches every component whose size is above 1e-6 of the largest to
+# <= 3e-5 relative; k_R's gradient is 6e-8 of the largest (the rotational stiffness hardly
+# acts in 0.25 s) and below what differences resolve here, so it gets the absolute floor.
 FD_STEP = 1e-3
 FD_RTOL = 1e-3
 FD_ATOL_OF_LARGEST = 1e-6

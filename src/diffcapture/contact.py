@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
+from diffcapture.jacobians import point_jacobian
 from diffcapture.mjcf import ModelBundle
 from diffcapture.scenario import Contact
 
@@ -102,10 +103,10 @@ def _planar_pose(d: mjx.Data, body: int):
     return d.xipos[body, :2], d.xmat[body, :2, :2]
 
 
-def _planar_twist(m: mjx.Model, d: mjx.Data, body: int):
+def _planar_twist(m, d: mjx.Data, body: int):
     """(v_com, omega_z, com) of a body from its Jacobian at the centre of mass."""
     com = d.xipos[body]
-    jacp, jacr = mjx.jac(m, d, com, body)
+    jacp, jacr = point_jacobian(m, d, com, body)
     return jacp[:, :2].T @ d.qvel, jacr[:, 2] @ d.qvel, com[:2]
 
 
@@ -115,7 +116,7 @@ def penalty_contact(bundle: ModelBundle, d: mjx.Data):
     Returns (xfrc_applied (nbody, 6), plate_forces (n_arms, 2) on each plate in the world
     frame, gaps (n_arms,) the signed plate-target distance, negative in penetration).
     """
-    s, lay, m = bundle.scenario, bundle.layout, bundle.mjx_model
+    s, lay, m = bundle.scenario, bundle.layout, bundle.mj_model
     params = s.contact
     t_center, t_rot = _planar_pose(d, lay.target_body)
     t_half = jnp.full((2,), s.target.target_side / 2)
@@ -179,8 +180,9 @@ def mjx_contact_plate_forces(bundle: ModelBundle, d: mjx.Data) -> jax.Array:
     for k in range(bundle.scenario.arms.n_arms):
         geom = int(lay.plate_geoms[k])
         mine = (contact.geom[:, 0] == geom) | (contact.geom[:, 1] == geom)
-        # Each contact owns the rows [efc_address, efc_address + 2 * (condim - 1)).
-        width = 2 * (contact.dim - 1)
+        # Each contact owns the rows [efc_address, efc_address + width): one for a
+        # frictionless contact (condim 1), 2 (condim - 1) for a pyramidal cone.
+        width = jnp.where(contact.dim == 1, 1, 2 * (contact.dim - 1))
         start = contact.efc_address
         in_rows = (rows[None, :] >= start[:, None]) & (rows[None, :] < (start + width)[:, None])
         row_mask = jnp.any(in_rows & mine[:, None] & (start[:, None] >= 0), axis=0)

@@ -19,8 +19,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
-from mujoco.mjx._src import support as mjx_support
 
+from diffcapture.jacobians import point_jacobian, point_jacobian_dot
 from diffcapture.mjcf import ModelBundle
 from diffcapture.pytree import pytree_dataclass
 from diffcapture.scenario import Scenario
@@ -126,17 +126,17 @@ def last_link_endpoint(bundle: ModelBundle, d: mjx.Data):
 def endpoint_jacobians(bundle: ModelBundle, d: mjx.Data):
     """J_ll (n_arms, 3, nv) and J'_ll Q' (n_arms, 3) from MJX's kinematics.
 
-    J'_ll Q' uses MJX's analytic Jacobian derivative (from cdof_dot, computed in
-    com_vel), i.e. the endpoint acceleration at Q'' = 0; the tests check it against a
-    JVP of the endpoint velocity through MJX kinematics.
+    J'_ll Q' uses the analytic Jacobian derivative (from cdof_dot, computed in com_vel),
+    i.e. the endpoint acceleration at Q'' = 0; the tests check it against a JVP of the
+    endpoint velocity through MJX kinematics.
     """
-    m, lay = bundle.mjx_model, bundle.layout
+    m, lay = bundle.mj_model, bundle.layout
     Js, Jdqs = [], []
     for k in range(bundle.scenario.arms.n_arms):
         site, body = int(lay.endpoint_sites[k]), int(lay.last_link_bodies[k])
         point = d.site_xpos[site]
-        jacp, jacr = mjx.jac(m, d, point, body)
-        jacp_dot, jacr_dot = mjx_support.jac_dot(m, d, point, body)
+        jacp, jacr = point_jacobian(m, d, point, body)
+        jacp_dot, jacr_dot = point_jacobian_dot(m, d, point, body)
         J = jnp.stack([jacp[:, 0], jacp[:, 1], jacr[:, 2]])
         Jd = jnp.stack([jacp_dot[:, 0], jacp_dot[:, 1], jacr_dot[:, 2]])
         Js.append(J)

@@ -147,9 +147,11 @@ def scenario_to_mjcf(s: Scenario) -> str:
     pairs = ""
     if mjx_contact:
         c = s.contact
+        # Frictionless contact is MuJoCo's condim 1 (a pyramid with mu = 0 is degenerate).
+        condim = 3 if c.friction > 0 else 1
         pairs = "<contact>" + "".join(
-            f'<pair geom1="arm{k + 1}_plate_geom" geom2="target_geom" condim="3" '
-            f'friction="{_f(c.friction, c.friction, 0.005, 0.0001, 0.0001)}" '
+            f'<pair geom1="arm{k + 1}_plate_geom" geom2="target_geom" condim="{condim}" '
+            f'friction="{_f(max(c.friction, 1e-6), max(c.friction, 1e-6), 0.005, 0.0001, 0.0001)}" '
             f'solref="{_f(*c.solref)}" solimp="{_f(*c.solimp)}"/>'
             for k in range(s.arms.n_arms)) + "</contact>"
     motors = ['<motor name="base_force_x" site="base_com" gear="1 0 0 0 0 0"/>',

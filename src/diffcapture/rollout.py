@@ -22,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 from mujoco import mjx
+from mujoco.mjx._src import smooth as mjx_smooth
 
 from diffcapture import contact as contact_law
 from diffcapture.control import Gains, control_inputs, controls
+from diffcapture.jacobians import wrench_to_qfrc
 from diffcapture.mjcf import ModelBundle
 from diffcapture.pytree import pytree_dataclass
 from diffcapture.scenario import Scenario
@@ -147,11 +149,22 @@ def _data_at(bundle: ModelBundle, template: mjx.Data, state: SimState) -> mjx.Da
 
 
 def _finish_step(bundle: ModelBundle, d: mjx.Data, ctrl, xfrc) -> mjx.Data:
-    """Actuation, acceleration (and MJX's constraint solver when it has contacts), Euler."""
+    """Actuation, acceleration (and MJX's constraint solver when it has contacts), Euler.
+
+    The contact wrenches of `xfrc` act only on the plates and the target, so they are
+    mapped to generalized forces for those bodies alone (`jacobians.wrench_to_qfrc`) and
+    the smooth acceleration is formed here, as mjx.fwd_acceleration does but without its
+    pass over every body of the tree.
+    """
     m = bundle.mjx_model
-    d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
+    lay = bundle.layout
+    qfrc = jnp.zeros_like(d.qvel)
+    for body in (*(int(b) for b in lay.plate_bodies), int(lay.target_body)):
+        qfrc = qfrc + wrench_to_qfrc(bundle.mj_model, d, body, xfrc[body, :3], xfrc[body, 3:])
+    d = d.replace(ctrl=ctrl, qfrc_applied=qfrc)
     d = mjx.fwd_actuation(m, d)
-    d = mjx.fwd_acceleration(m, d)
+    qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
+    d = d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=mjx_smooth.solve_m(m, d, qfrc_smooth))
     if d._impl.efc_J.size == 0:
         d = d.replace(qacc=d.qacc_smooth)
     else:
