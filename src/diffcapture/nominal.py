@@ -41,7 +41,9 @@ from diffcapture.rollout import (SIGNAL_INDEX, SIGNALS, Rollout, RolloutResult,
                                  TargetInitialState, signal_thresholds)
 from diffcapture.scenario import Scenario, ScenarioError, scenario_to_dict
 
-DEFAULT_OUT = "out/nominal"
+DEFAULT_OUT = "runs/nominal"
+# Written by `diffcapture grid`; the nominal job uses it when no --gains is given.
+GRID_BEST = Path("runs") / "grid" / "best.toml"
 SUMMARY_FILE = "summary.json"
 TRAJECTORY_FILE = "trajectory.npz"
 GAINS_FILE = "gains.toml"
@@ -463,7 +465,8 @@ def register(subparsers) -> None:
     p.add_argument("--gains", metavar="FILE",
                    help="gains TOML file: [impedance] m_T c_T k_T m_R c_R k_R (a number or "
                         "one per arm), optional [base_pd] kp_T kp_R kd_T kd_R (e.g. a grid "
-                        "or tune best.toml); default the scenario's [impedance]/[base_pd]")
+                        "or tune best.toml); default runs/grid/best.toml when `diffcapture grid` has "
+                        "written it, else the scenario's [impedance]/[base_pd]")
     p.add_argument("--gain", metavar="NAME=VALUE", action="append", default=[],
                    dest="gain_overrides",
                    help="override one gain, e.g. m_T=20 or c_T=[500,600] (repeatable)")
@@ -487,7 +490,11 @@ def run(args) -> int:
         s = s.replace(simulation=replace(s.simulation, duration=float(args.duration)))
     if args.contact is not None:
         s = s.replace(contact=replace(s.contact, law=args.contact))
-    tables = (read_gain_tables(args.gains, s) if args.gains else default_gain_tables(s))
+    gains_path = args.gains
+    if gains_path is None and GRID_BEST.exists():
+        gains_path = str(GRID_BEST)
+        print(f"nominal: gains from {gains_path} (the grid's best set)", file=sys.stderr)
+    tables = (read_gain_tables(gains_path, s) if gains_path else default_gain_tables(s))
     for text in args.gain_overrides:
         tables = merge_gain_tables(tables, parse_gain_override(text), s, f"--gain {text}")
     device = jax.devices("cpu")[0] if args.platform == "cpu" else jax.devices()[0]
