@@ -25,7 +25,6 @@ from diffcapture import rollout
 from diffcapture.control import ImpedanceGains, control_inputs, endpoint_jacobians, \
     impedance_qacc, last_link_endpoint, make_gains
 from diffcapture.mjcf import build_model
-from diffcapture.scenario import Controller
 
 EQ6_RTOL = 1e-10
 DAMPED_RTOL = 1e-10
@@ -34,7 +33,7 @@ REACTION_AWARE_FACTOR = 50.0
 N_STATES = 8  # random states for the identities
 
 # Free-space closed loop: 1 s from rest but for a small velocity on every arm joint.
-CLOSED_LOOP_STEPS = 1000
+CLOSED_LOOP_DURATION = 1.0  # s
 ARM_JOINT_RATE = 0.02  # rad/s initial velocity of each arm joint (alternating sign)
 
 
@@ -168,7 +167,8 @@ def _closed_loop(bundle):
             new, _ = rollout.physics_step(bundle, template, gains, state, update_control=True)
             return new, (state.qpos, state.qvel, new.diverged)
 
-        _, (qpos, qvel, diverged) = jax.lax.scan(step, state, None, length=CLOSED_LOOP_STEPS)
+        n_steps = int(round(CLOSED_LOOP_DURATION / bundle.scenario.simulation.dt))
+        _, (qpos, qvel, diverged) = jax.lax.scan(step, state, None, length=n_steps)
         return qpos, qvel, diverged
 
     return run

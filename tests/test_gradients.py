@@ -8,9 +8,12 @@ divided by its value for the default gains, plus the final target speed: every g
 moves some part of it within conftest.SHORT_DURATION. Gains are varied in log space
 (theta = log g, the same value for both arms), so each component is g dL/dg.
 
-Tolerance: |grad - fd| <= FD_RTOL |fd| + FD_ATOL max|fd|. Central differences with step
-FD_STEP in log space have truncation error of order FD_STEP^2 (about 1e-8 here) and
-rounding error of order 1e-16 / FD_STEP, both far below FD_RTOL.
+Tolerance: |grad - fd| <= FD_RTOL |fd| + FD_ATOL max|fd|. The Hertz-like contact force
+k d^1.5 is continuously differentiable but its curvature is unbounded at first touch, so
+central differences converge to the derivative only like FD_STEP^0.5, not FD_STEP^2
+(measured: the difference to the reverse-mode value shrinks about 4x per decade of
+step, from 2e-4 at a step of 1e-2 to 5e-6 at 1e-6, relative). FD_STEP = 1e-6 keeps that
+error near 1e-5 while the rounding error, about 1e-16 / FD_STEP, stays near 1e-10.
 """
 
 from __future__ import annotations
@@ -28,9 +31,9 @@ from diffcapture.control import BASE_PD_FIELDS, IMPEDANCE_FIELDS, BasePDGains, G
 from diffcapture.rollout import SIGNAL_INDEX, TargetInitialState, simulate
 
 GAIN_NAMES = IMPEDANCE_FIELDS + BASE_PD_FIELDS  # the ten gains
-FD_STEP = 1e-4
-FD_RTOL = 1e-5
-FD_ATOL = 1e-7
+FD_STEP = 1e-6
+FD_RTOL = 1e-4
+FD_ATOL = 1e-6
 CHECKPOINT_RTOL = 1e-10  # checkpointed against plain reverse mode: the same arithmetic
 
 INTEGRALS = ("base_displacement", "base_attitude", "target_speed", "u_T_x", "u_T_y", "u_R",

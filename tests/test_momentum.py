@@ -12,12 +12,13 @@ bias bracket in the base's ctrl, and that is an external force. The library has 
 "thrusters off" switch, so a local step, built from rollout's own stages, zeroes the base
 entries of ctrl and otherwise does what rollout.physics_step does.
 
-Tolerance: MOMENTUM_RTOL of the initial momentum (the target's, 136 N s and 138 N m s).
-Semi-implicit Euler with a configuration-dependent mass matrix conserves momentum only to
-O(dt), not exactly. Measured over this 1 s run, in which the impact moves 35 N s (a quarter
-of the target's momentum) into the SMS: drift 8.0e-6 (linear) and 3.4e-6 (angular) at
-dt = 1 ms, 4.0e-6 and 1.7e-6 at dt = 0.5 ms, so it is the integrator's and not a force
-that fails to cancel (an unbalanced contact force would leave a fraction of 35 N s).
+Tolerance: MOMENTUM_DRIFT_PER_DT * dt of the initial momentum (the target's, 136 N s
+and 138 N m s). Semi-implicit Euler with a configuration-dependent mass matrix conserves
+momentum only to O(dt), not exactly. Measured over this 1 s run, in which the impact moves
+35 N s (a quarter of the target's momentum) into the SMS, the largest drift (linear,
+angular) was 5.6e-5, 2.0e-5 at dt = 2 ms; 2.8e-5, 1.0e-5 at 1 ms; 1.4e-5, 5.1e-6 at
+0.5 ms: proportional to dt, so it is the integrator's, not a force that fails to cancel
+(an unbalanced contact force would leave a fixed fraction of the 35 N s at any dt).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from diffcapture import rollout
 from diffcapture.control import control_inputs, controls, make_gains
 
 IMPACT_DURATION = 1.0  # s; contact starts at about 0.04 s
-MOMENTUM_RTOL = 3e-5
+MOMENTUM_DRIFT_PER_DT = 0.05  # 1/s: 1e-4 at dt = 2 ms, about twice the measured drift
 MIN_TRANSFER = 0.1  # the impact must move at least this fraction of the target's momentum
 
 
@@ -106,12 +107,13 @@ def test_impact_happens_with_arms_only(impact, bundle):
     assert abs(target_p[-1] - p0) > MIN_TRANSFER * abs(p0)  # momentum changed hands
 
 
-def test_linear_and_angular_momentum_conserved(impact):
+def test_linear_and_angular_momentum_conserved(impact, scenario):
     P, L = impact["P"], impact["L"]
+    tol = MOMENTUM_DRIFT_PER_DT * scenario.simulation.dt
     p_scale = np.linalg.norm(P[0])
     l_scale = abs(L[0])
     drift_p = np.abs(P - P[0]).max() / p_scale
     drift_l = np.abs(L - L[0]).max() / l_scale
     print(f"relative drift over the impact: linear {drift_p:.2e}, angular {drift_l:.2e}")
-    assert drift_p < MOMENTUM_RTOL
-    assert drift_l < MOMENTUM_RTOL
+    assert drift_p < tol
+    assert drift_l < tol

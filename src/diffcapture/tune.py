@@ -669,26 +669,30 @@ def write_history_csv(result: TuneResult, path: str | Path) -> None:
 
 def plot_history(result: TuneResult, path: str | Path, reference_J: float | None = None,
                  reference_label: str = "grid's best set") -> None:
-    """J (exact Eq. 15) and the loss against iteration for every start; the reference J as
-    a horizontal line when known."""
+    """Top: J (exact Eq. 15) against iteration for every start, with the reference J as a
+    horizontal line when known. Bottom: the objective J + penalty (log scale)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     h = result.history
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True)
     it = np.arange(h["J"].shape[0])
     for i in range(result.n_starts):
-        line, = ax.plot(it, h["J"][:, i], lw=1.5, label=f"J, start {i}" if i < 8 else None)
-        ax.plot(it, h["loss"][:, i], lw=0.8, ls=":", color=line.get_color())
+        label = f"start {i}" if i < 8 else None
+        line, = ax.plot(it, h["J"][:, i], lw=1.5, marker=".", label=label)
+        ax2.plot(it, h["loss"][:, i], lw=1.2, color=line.get_color())
     if reference_J is not None and np.isfinite(reference_J):
         ax.axhline(reference_J, color="k", ls="--", lw=1, label=f"J of the {reference_label}")
-    ax.set_xlabel("iteration (gradient evaluations)")
-    ax.set_ylabel("J (Eq. 15, dimensionless); dotted: J + penalty")
+    ax.set_ylabel("J (Eq. 15, dimensionless)")
     ax.set_title("Gradient tuning of the Impedance+PD gains (Eq. 15)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    ax2.set_yscale("log")
+    ax2.set_xlabel("iteration (gradient evaluations)")
+    ax2.set_ylabel("objective J + requirement penalty")
+    ax2.grid(alpha=0.3, which="both")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
