@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diffcapture import cli
+from diffcapture import Scenario, cli
 from diffcapture.evaluation import evaluate
 from diffcapture.sweep import (GAIN_COLUMNS, TABLE3_RATES_DEG_S, TABLE3_SPEEDS_CM_S,
                                ChunkLayout, EmptyRangeError, GainGrid, GridResult,
@@ -54,8 +54,10 @@ def test_table2_has_the_papers_35_sets():
     np.testing.assert_allclose(g.columns["k_T"], k, rtol=1e-12)
     for t, r in (("m_T", "m_R"), ("c_T", "c_R"), ("k_T", "k_R")):
         np.testing.assert_allclose(g.columns[r], 10 * g.columns[t], rtol=1e-12)
+    pd = Scenario().base_pd  # Table 2 gives no base PD gains: the scenario's are used
     assert g.row(7) == {"m_T": 10.0, "c_T": 500.0, "k_T": 0.5, "m_R": 100.0, "c_R": 5000.0,
-                        "k_R": 5.0, "kp_T": 1.0, "kp_R": 1.0, "kd_T": 2.0, "kd_R": 2.0}
+                        "k_R": 5.0, "kp_T": pd.kp_T, "kp_R": pd.kp_R, "kd_T": pd.kd_T,
+                        "kd_R": pd.kd_R}
     # The Result column: 13 printed passes/fails of each kind, 8 read from lost symbols.
     assert sum(g.paper_pass) == 16 and sum(g.interpreted) == 8
     assert g.paper_symbol.count("×") == 19 and g.paper_symbol.count("\\checkmark") == 8

@@ -107,6 +107,14 @@ def test_checkpointed_and_plain_gradients_agree(bundle, tuner, start, nominal_ic
                                tuner.space.flatten(at_start["grads"]), rtol=1e-9, atol=0)
 
 
+def test_forward_mode_gradient_equals_reverse_mode(bundle, tuner, start, nominal_ic, at_start):
+    forward = Tuner(bundle, dataclasses.replace(OPTIONS, gradient="forward"))
+    m = forward.evaluate(stack_gains([start, start]), nominal_ic)
+    np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=1e-12)
+    np.testing.assert_allclose(forward.space.flatten(m["grads"]),
+                               tuner.space.flatten(at_start["grads"]), rtol=1e-9, atol=0)
+
+
 @pytest.fixture(scope="module")
 def runaway(start):
     """A start whose base PD gain is absurd: the base command overflows after impact."""

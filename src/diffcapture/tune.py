@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Callable
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -88,6 +89,12 @@ class TuneOptions:
       unit of J's largest weighted terms.
     - `duration`: simulated seconds (None: the scenario's 60 s); `chunk_steps`: steps per
       checkpointed chunk (None: the scenario's); `checkpoint`: checkpoint the chunks.
+    - `gradient`: "reverse" (reverse-mode autodiff through the checkpointed rollout) or
+      "forward" (forward mode, one tangent per tuned gain pushed through the same
+      rollout at once). Both are exact and agree to rounding. Forward mode keeps no tape
+      at all and, with 6-10 gains on a GPU that is latency-bound at batch 1, costs a
+      small multiple of one forward rollout; reverse mode's cost does not grow with the
+      number of gains.
     """
 
     iterations: int = 40
@@ -103,6 +110,7 @@ class TuneOptions:
     duration: float | None = None
     chunk_steps: int | None = None
     checkpoint: bool = True
+    gradient: str = "reverse"
 
     def __post_init__(self):
         _require(isinstance(self.iterations, int) and self.iterations >= 1, "iterations",
@@ -123,6 +131,8 @@ class TuneOptions:
         if self.chunk_steps is not None:
             _require(isinstance(self.chunk_steps, int) and self.chunk_steps >= 1,
                      "chunk_steps", "an integer >= 1", self.chunk_steps)
+        _require(self.gradient in GRADIENT_MODES, "gradient", " or ".join(GRADIENT_MODES),
+                 self.gradient)
 
 
 # ---------------------------------------------------------------------------------------
@@ -276,7 +286,31 @@ def _select(mask: jax.Array, new, old):
     return jax.tree_util.tree_map(pick, new, old)
 
 
-def make_step(objective: Callable, optimizer: optax.GradientTransformation) -> Callable:
+GRADIENT_MODES = ("reverse", "forward")
+
+
+def forward_value_and_grad(objective: Callable) -> Callable:
+    """Like jax.value_and_grad(objective, has_aux=True), by forward mode: a JVP along each
+    basis direction of the flattened parameters, vmapped. The primal does not depend on
+    the batched tangent, so it is computed once; only the tangents carry the batch axis.
+    """
+    def value_and_grad(params, *args):
+        flat, unravel = jax.flatten_util.ravel_pytree(params)
+
+        def along(direction):
+            (loss, aux), (dloss, _) = jax.jvp(lambda x: objective(unravel(x), *args),
+                                              (flat,), (direction,))
+            return loss, aux, dloss
+
+        basis = jnp.eye(flat.size, dtype=flat.dtype)
+        loss, aux, dloss = jax.vmap(along, out_axes=(None, None, 0))(basis)
+        return (loss, aux), unravel(dloss)
+
+    return value_and_grad
+
+
+def make_step(objective: Callable, optimizer: optax.GradientTransformation,
+              gradient: str = "reverse") -> Callable:
     """step(params, opt_state, fixed, ics, active) -> (params, opt_state, metrics).
 
     Every leaf of params / opt_state / fixed leads with the start axis (S,); ics is shared
@@ -285,8 +319,11 @@ def make_step(objective: Callable, optimizer: optax.GradientTransformation) -> C
     `active` and its loss and gradient are finite and its rollout did not diverge, so a
     failing start can never disturb the others. Not jitted: wrap it in jax.jit.
     """
-    value_and_grad = jax.vmap(jax.value_and_grad(objective, has_aux=True),
-                              in_axes=(0, 0, None))
+    if gradient == "forward":
+        one = forward_value_and_grad(objective)
+    else:
+        one = jax.value_and_grad(objective, has_aux=True)
+    value_and_grad = jax.vmap(one, in_axes=(0, 0, None))
 
     def step(params, opt_state, fixed, ics, active):
         (loss, aux), grads = value_and_grad(params, fixed, ics)
@@ -422,7 +459,7 @@ class Tuner:
                                options.tune_base_pd)
         self.objective = make_objective(bundle, self.space, options)
         self.optimizer = make_optimizer(options)
-        self._step = jax.jit(make_step(self.objective, self.optimizer))
+        self._step = jax.jit(make_step(self.objective, self.optimizer, options.gradient))
         self._compiled = {}
         self.compile_s = 0.0
 
@@ -679,17 +716,24 @@ def plot_history(result: TuneResult, path: str | Path, reference_J: float | None
     h = result.history
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True)
     it = np.arange(h["J"].shape[0])
+    # Stopped starts hold NaN and a start that blew up can reach inf or ~1e300, which
+    # matplotlib's log ticks cannot handle: such values are left off the plot.
+    plottable = lambda v, lo: np.where(np.isfinite(v) & (v > lo) & (np.abs(v) < 1e30), v,  # noqa
+                                       np.nan)
+    loss = plottable(h["loss"], 0.0)
+    J = plottable(h["J"], -np.inf)
     for i in range(result.n_starts):
         label = f"start {i}" if i < 8 else None
-        line, = ax.plot(it, h["J"][:, i], lw=1.5, marker=".", label=label)
-        ax2.plot(it, h["loss"][:, i], lw=1.2, color=line.get_color())
+        line, = ax.plot(it, J[:, i], lw=1.5, marker=".", label=label)
+        ax2.plot(it, loss[:, i], lw=1.2, color=line.get_color())
     if reference_J is not None and np.isfinite(reference_J):
         ax.axhline(reference_J, color="k", ls="--", lw=1, label=f"J of the {reference_label}")
     ax.set_ylabel("J (Eq. 15, dimensionless)")
     ax.set_title("Gradient tuning of the Impedance+PD gains (Eq. 15)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax2.set_yscale("log")
+    if np.isfinite(loss).any():
+        ax2.set_yscale("log")
     ax2.set_xlabel("iteration (gradient evaluations)")
     ax2.set_ylabel("objective J + requirement penalty")
     ax2.grid(alpha=0.3, which="both")
@@ -753,6 +797,9 @@ def register(subparsers) -> None:
     p.add_argument("--robust-samples", type=int, default=None, metavar="N",
                    help="instead of the grid, N random initial conditions over the ranges "
                         "of the speeds, rates and directions given")
+    p.add_argument("--gradient", choices=GRADIENT_MODES, default=TuneOptions.gradient,
+                   help="reverse-mode (checkpointed) or forward-mode autodiff; exact "
+                        "either way, forward is faster on a GPU for these few gains")
     p.add_argument("--grid-best", metavar="FILE", default=None,
                    help="the grid's best.toml (default runs/grid/best.toml if it exists): "
                         "its J under the same objective is drawn as a line on the plot and "
@@ -785,7 +832,7 @@ def run(args) -> int:
         final_lr_fraction=args.final_lr_fraction, clip_norm=args.clip, per_arm=args.per_arm,
         tune_base_pd=args.tune_base_pd, penalty_weight=args.penalty_weight,
         penalty_margin=args.penalty_margin, hold_weight=args.hold_weight,
-        duration=args.duration, chunk_steps=args.chunk_steps)
+        duration=args.duration, chunk_steps=args.chunk_steps, gradient=args.gradient)
     space = GainSpace(scenario.arms.n_arms, options.per_arm, options.tune_base_pd)
     from diffcapture.sweep import DEFAULT_GRID_DIR
 
