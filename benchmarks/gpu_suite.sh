@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU measurements behind README's tables, in one go (about 6 minutes on one H100).
+# The GPU measurements behind README's tables, in one go (about 8 minutes on one H100).
 # Usage: bash benchmarks/gpu_suite.sh OUT_DIR
 set -u
 out=${1:-benchmarks/results}
@@ -10,5 +10,7 @@ nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
 python3 benchmarks/throughput.py --batches 1,32768 --steps 1000 --baseline-steps 0 \
   --tag jacobians --out "$out" 2>&1 | tail -3
 python3 benchmarks/sweep_speed.py --map 100 100 --out "$out" 2>&1 | tail -3
-python3 benchmarks/tune_speed.py --duration 60 --float32 --repeats 1 \
-  --out "$out/tune_speed-60s.json" 2>&1 | tail -4
+for mode in forward reverse; do
+  python3 benchmarks/tune_speed.py --duration 60 --float32 --repeats 1 --gradient $mode \
+    --out "$out/tune_speed-60s-$mode.json" 2>&1 | tail -4
+done

@@ -49,5 +49,4 @@ from diffcapture.tune import TuneResult
 from diffcapture.tune import Tuner
 from diffcapture.tune import tune_gains
 from diffcapture.tune import load_gains_toml
-from diffcapture.nominal import load_gains
-from diffcapture.nominal import verdicts_from_trajectory
+from diffcapture.gains_file import load_gains

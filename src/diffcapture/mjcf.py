@@ -88,7 +88,7 @@ def deployed_geometry(s: Scenario) -> dict[str, np.ndarray]:
         reach = s.spring.rest_length + s.plate.plate_thickness / 2
         half_h = s.plate.height / 2
         # The front face's two corners; the one furthest along +x faces the target.
-        cx, cy = x + reach * math.cos(phi), y + reach * math.sin(phi)
+        cx = x + reach * math.cos(phi)
         fronts.append(max(cx + sgn * half_h * -math.sin(phi) for sgn in (-1, 1)))
     return {"endpoints": np.array(endpoints), "last_link_angles": np.array(angles),
             "plate_front_x": np.array(fronts)}

@@ -36,6 +36,7 @@ import numpy as np
 from diffcapture.control import (BASE_PD_FIELDS, IMPEDANCE_FIELDS, BasePDGains, Gains,
                                  ImpedanceGains)
 from diffcapture.evaluation import Evaluation, evaluate
+from diffcapture.gains_file import read_gain_tables
 from diffcapture.mjcf import build_model
 from diffcapture.requirements import REQUIREMENTS
 from diffcapture.rollout import Rollout, RolloutResult, TargetInitialState
@@ -351,23 +352,15 @@ def gains_toml_text(gains: Mapping[str, float], comment: str = "") -> str:
 
 
 def load_gains_file(path: str | Path, scenario: Scenario) -> Scenario:
-    """The scenario with its [impedance] and [base_pd] values replaced by a gains file's."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text("utf-8"))
-    except OSError as err:
-        raise GridError(f"{path}: cannot read: {err.strerror}") from None
-    except tomllib.TOMLDecodeError as err:
-        raise GridError(f"{path}: not valid TOML: {err}") from None
-    unknown = sorted(set(data) - {"impedance", "base_pd"})
-    if unknown:
-        raise UnknownColumnError(f"{path}: unknown table [{unknown[0]}]: a gains file has "
-                                 "[impedance] and [base_pd]")
-    s = scenario_from_dict(data, scenario)
-    for name in GAIN_COLUMNS:
-        section = "impedance" if name in IMPEDANCE_FIELDS else "base_pd"
-        _check_gain(name, getattr(getattr(s, section), name), str(path))
-    return s
+    """The scenario with its [impedance] and [base_pd] values replaced by a gains file's
+    (read by gains_file.read_gain_tables). A grid row holds one set for both arms, so
+    per-arm values are refused here."""
+    tables = read_gain_tables(path, scenario)
+    for key, v in tables["impedance"].items():
+        if isinstance(v, list):
+            raise InvalidGainError(f"{path}: impedance.{key} = {v!r} is out of range: "
+                                   "allowed one number for both arms in a grid or map")
+    return scenario_from_dict(tables, scenario)
 
 
 def scenario_gains(scenario: Scenario) -> dict[str, float]:

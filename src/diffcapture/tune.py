@@ -36,7 +36,6 @@ import csv
 import json
 import math
 import time
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -47,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from diffcapture.gains_file import load_gains
 from diffcapture.control import (BASE_PD_FIELDS, IMPEDANCE_FIELDS, BasePDGains, Gains,
                                  ImpedanceGains, make_gains, stack_gains)
 from diffcapture.cost import COST_TERMS, cost_eq15
@@ -584,42 +584,9 @@ def table2_gains(row: int, scenario: Scenario, path: Path = TABLE2_PATH) -> Gain
 
 
 def load_gains_toml(path: str | Path, scenario: Scenario) -> Gains:
-    """Gains from a TOML file: `[impedance]` m_T .. k_R (a number for both arms or one per
-    arm) and `[base_pd]` kp_T .. kd_R; missing keys keep the scenario's values, other
-    tables (such as a grid's recorded evaluation) are ignored.
-
-    The file is also a valid scenario file when every impedance value is one number.
-    """
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
-    except OSError as err:
-        raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
-    n_arms = scenario.arms.n_arms
-    values = {}
-    for table, fields in (("impedance", IMPEDANCE_FIELDS), ("base_pd", BASE_PD_FIELDS)):
-        section = data.get(table, {})
-        unknown = sorted(set(section) - set(fields))
-        if unknown:
-            raise ScenarioError(f"{path}: unknown key {table}.{unknown[0]}: allowed keys are "
-                                f"{', '.join(fields)}")
-        out = {}
-        for key, v in section.items():
-            name = f"{table}.{key}"
-            arr = np.atleast_1d(np.asarray(v, dtype=object))
-            ok = all(isinstance(x, (int, float)) and not isinstance(x, bool)
-                     and math.isfinite(x) and x >= 0 for x in arr)
-            _require(ok, name, "a finite number >= 0 (or one per arm)", v)
-            if table == "base_pd" or arr.size == 1:
-                _require(arr.size == 1, name, "one number", v)
-                out[key] = float(arr[0])
-            else:
-                _require(arr.size == n_arms, name, f"one number or {n_arms} (one per arm)", v)
-                out[key] = [float(x) for x in arr]
-        values[table] = out
-    return make_gains(scenario, impedance=values["impedance"], base_pd=values["base_pd"])
+    """Gains from a gains file (gains_file.load_gains: `[impedance]` m_T .. k_R, a number
+    for both arms or one per arm, optional `[base_pd]`), validated by name."""
+    return load_gains(path, scenario)
 
 
 def parse_start(text: str, scenario: Scenario) -> Gains:
