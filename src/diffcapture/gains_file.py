@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from diffcapture.control import BASE_PD_FIELDS, IMPEDANCE_FIELDS, Gains, make_gains
-from diffcapture.scenario import Scenario, ScenarioError
+from diffcapture.scenario import Scenario, ScenarioError, read_toml_file
 
 # Allowed range of each gain: the virtual masses divide Eq. 6, so they must be > 0; every
 # damping, stiffness and PD gain may be 0 (that term switched off) but not negative.
@@ -79,13 +79,7 @@ def read_gain_tables(path: str | Path, scenario: Scenario) -> dict[str, dict[str
     """The gain tables of a TOML file (`[impedance]` m_T, c_T, k_T, m_R, c_R, k_R, each a
     number or one per arm; optional `[base_pd]` kp_T, kp_R, kd_T, kd_R), validated and
     completed with the scenario's values for keys the file leaves out."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
-    except OSError as err:
-        raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
+    data = read_toml_file(path)
     if "impedance" not in data:
         raise ScenarioError(f"{path}: a gains file needs an [impedance] table")
     return merge_gain_tables(default_gain_tables(scenario), data, scenario, str(path))

@@ -508,14 +508,18 @@ def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) ->
 
 def load_scenario(path: str | Path, base: Scenario | None = None) -> Scenario:
     """Reads a scenario TOML file: sections named as the fields of `Scenario`."""
+    return scenario_from_dict(read_toml_file(path), base)
+
+
+def read_toml_file(path: str | Path) -> dict[str, Any]:
+    """A TOML file's tables; unreadable or invalid files raise ScenarioError naming it."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text("utf-8"))
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"{path}: not valid TOML: {err}") from None
     except OSError as err:
         raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
-    return scenario_from_dict(data, base)
 
 
 def parse_override(text: str) -> dict[str, Any]:
