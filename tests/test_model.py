@@ -153,6 +153,30 @@ def test_mjx_contact_law_model_loads_in_c_mujoco(tmp_path):
     assert m.opt.iterations == s.contact.solver_iterations
 
 
+def test_mjx_contact_law_impact_is_physical_in_c_mujoco():
+    """Plain MuJoCo on the "mjx"-law model (frictionless pairs, condim 1): the impact
+    slows the target and nothing is thrown. Fast stand-in for the slow MJX check below.
+
+    Uncontrolled arms, 0.4 s (200 steps at 2 ms), with 5 solver iterations (C MuJoCo's
+    Newton solver at a single iteration throws the 0.35 kg plate at tens of m/s; from 5
+    on the result no longer changes): the target keeps moving towards the SMS but slower
+    than 5 cm/s, and no coordinate exceeds 1 m/s or rad/s (a degenerate friction pyramid
+    once threw the target itself to 3.4 m/s).
+    """
+    b = build_model(Scenario().replace(contact=Contact(law="mjx", solver_iterations=5)))
+    m = b.mj_model
+    assert m.pair_dim.tolist() == [1, 1]
+    d = mujoco.MjData(m)
+    d.qvel[b.layout.target_dofs] = [-0.05, 0.0, math.radians(1.0)]
+    touched = False
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+        touched |= d.ncon > 0
+        assert np.max(np.abs(d.qvel)) < 1.0
+    assert touched
+    assert -0.05 < d.qvel[b.layout.target_dofs[0]] < -0.01
+
+
 def _mjx_law_vs_converged_c(n_steps: int):
     """Target velocity after n_steps of the nominal case: MJX with the configured solver
     iterations, and C MuJoCo with 50 (converged) on the same pairs."""

@@ -285,6 +285,22 @@ def test_ic_grid_is_the_cartesian_product():
     np.testing.assert_allclose(np.degrees(np.asarray(ics.rate))[:3], [1.0, 2.0, 3.0])
 
 
+def test_robust_loss_is_the_mean_over_initial_states(tuner, start):
+    # Forward only, one compile: the objective over (a, b) against the objective over
+    # (a, a) and (b, b), which are the single-state objectives (same shapes, no recompile).
+    ics = ic_grid([5.0, 10.0], [1.0])
+    objective = jax.jit(tuner.objective)
+    params = jax.tree_util.tree_map(lambda x: x[0], tuner.space.encode(
+        jax.device_get(stack_gains([start]))))
+    both = objective(params, start, ics)
+    singles = [objective(params, start, jax.tree_util.tree_map(lambda x: x[jnp.array([i, i])], ics))
+               for i in range(2)]
+    np.testing.assert_allclose(both[0], np.mean([float(l) for l, _ in singles]), rtol=1e-12)
+    np.testing.assert_allclose(both[1]["margins"],
+                               np.minimum(singles[0][1]["margins"], singles[1][1]["margins"]),
+                               rtol=1e-12)
+
+
 @pytest.mark.slow
 def test_robust_objective_is_the_mean_over_initial_states(bundle, tuner, start):
     # A third gradient compile (two initial states), hence slow; the per-state objective

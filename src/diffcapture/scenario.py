@@ -181,7 +181,11 @@ class Contact:
     `law = "mjx"`: MuJoCo's own soft contact between the plate and target boxes, through
     explicit contact pairs, with `solref` and `solimp`, and `solver_iterations` fixed so
     reverse-mode gradients work. `solref` 0.02 s keeps the contact time constant ten steps
-    long, as MuJoCo advises (at least two).
+    long, as MuJoCo advises (at least two). MJX at one iteration follows converged C
+    MuJoCo within a few per cent (tests/test_model.py); C MuJoCo itself needs about 5
+    iterations on this model (at 1 it throws the light plate), so raise
+    `solver_iterations` for a model meant for plain MuJoCo. The penalty law lives in JAX,
+    not in MJCF: its exported model has MuJoCo's contacts switched off.
     """
 
     law: str = "penalty"
