@@ -298,6 +298,22 @@ def chunk_body(bundle: ModelBundle, n_steps_chunk: int, log_every: int | None):
     return run
 
 
+def time_chunks(s: Scenario, duration: float, chunk_steps: int | None,
+                log_every: int | None) -> tuple[int, int, int]:
+    """(total steps, steps per chunk, number of chunks) for a rollout of `duration`.
+
+    A chunk is at most `chunk_steps` (default simulation.chunk_steps) and a whole number of
+    controller periods and of log intervals; the last chunk runs past the end masked.
+    """
+    total_steps = int(round(duration / s.simulation.dt))
+    unit = s.controller.period_steps
+    if log_every is not None:
+        unit = math.lcm(log_every, unit)
+    chunk = chunk_steps or s.simulation.chunk_steps
+    chunk = max(unit, (min(chunk, total_steps) // unit) * unit)
+    return total_steps, chunk, -(-total_steps // chunk)
+
+
 @dataclass
 class RolloutResult:
     """Host-side results of a batched rollout (numpy arrays, leading batch axis)."""
@@ -339,16 +355,10 @@ class Rollout:
         s = bundle.scenario
         self.dtype = dtype or jnp.result_type(float)
         self.duration = s.simulation.duration if duration is None else duration
-        self.total_steps = int(round(self.duration / s.simulation.dt))
-        period = s.controller.period_steps
-        chunk = chunk_steps or s.simulation.chunk_steps
-        chunk = max(period, (min(chunk, self.total_steps) // period) * period)
         self.log_every = s.simulation.log_every if log else None
-        if self.log_every is not None:
-            step = math.lcm(self.log_every, period)
-            chunk = max(step, (chunk // step) * step)
+        self.total_steps, chunk, self.n_chunks = time_chunks(s, self.duration, chunk_steps,
+                                                             self.log_every)
         self.chunk_steps = chunk
-        self.n_chunks = -(-self.total_steps // chunk)
         self.mesh = mesh
         body = jax.vmap(chunk_body(bundle, chunk, self.log_every),
                         in_axes=(0, 0, 0, None, None, None))
@@ -439,11 +449,7 @@ def simulate(bundle: ModelBundle, gains: Gains, ic: TargetInitialState, *,
     s = bundle.scenario
     dtype = dtype or jnp.result_type(float)
     duration = s.simulation.duration if duration is None else duration
-    total_steps = int(round(duration / s.simulation.dt))
-    period = s.controller.period_steps
-    chunk = chunk_steps or s.simulation.chunk_steps
-    chunk = max(period, (min(chunk, total_steps) // period) * period)
-    n_chunks = -(-total_steps // chunk)
+    total_steps, chunk, n_chunks = time_chunks(s, duration, chunk_steps, None)
     body = chunk_body(bundle, chunk, None)
     template = make_template(bundle, dtype)
     thresholds = signal_thresholds(s, dtype)
