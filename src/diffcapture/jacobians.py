@@ -19,7 +19,7 @@ from mujoco import mjx
 
 
 @functools.lru_cache(maxsize=None)
-def _ancestor_dofs_cached(key: int, parent: tuple, dof_body: tuple, body: int) -> np.ndarray:
+def _ancestor_dofs_cached(parent: tuple, dof_body: tuple, body: int) -> np.ndarray:
     chain = set()
     b = body
     while b > 0:
@@ -30,7 +30,7 @@ def _ancestor_dofs_cached(key: int, parent: tuple, dof_body: tuple, body: int) -
 
 def ancestor_dofs(mj_model: mujoco.MjModel, body: int) -> np.ndarray:
     """(nv,) bool: the dofs whose motion moves `body` (its own and its ancestors')."""
-    return _ancestor_dofs_cached(id(mj_model), tuple(int(p) for p in mj_model.body_parentid),
+    return _ancestor_dofs_cached(tuple(int(p) for p in mj_model.body_parentid),
                                  tuple(int(b) for b in mj_model.dof_bodyid), int(body))
 
 
