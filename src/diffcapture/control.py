@@ -184,12 +184,16 @@ def _diag3(t: jax.Array, r: jax.Array) -> jax.Array:
     return jnp.stack([t, t, r])
 
 
+def impedance_matrices(gains: ImpedanceGains, arm: int):
+    """Eq. 4: the diagonals of M_i, D_i, K_i of one arm, each (3,)."""
+    return (_diag3(gains.m_T[arm], gains.m_R[arm]), _diag3(gains.c_T[arm], gains.c_R[arm]),
+            _diag3(gains.k_T[arm], gains.k_R[arm]))
+
+
 def impedance_qacc(gains: ImpedanceGains, u: ControlInputs, arm: int, damping: float):
     """Eq. 6: Q''_k = -(M_i J_ll)^+ [M_i J'_ll Q' + D_i (J_ll Q' - X'_des)
     + K_i (X_ll - X_ll,des) + A_el], X'_des = 0. Returns Q''_k (nv,)."""
-    Mi = _diag3(gains.m_T[arm], gains.m_R[arm])
-    Di = _diag3(gains.c_T[arm], gains.c_R[arm])
-    Ki = _diag3(gains.k_T[arm], gains.k_R[arm])
+    Mi, Di, Ki = impedance_matrices(gains, arm)
     A = Mi[:, None] * u.J_ll[arm]
     rhs = Mi * u.Jdot_qdot[arm] + Di * u.edot_ll[arm] + Ki * u.e_ll[arm] + u.A_el[arm]
     return -damped_pinv(A, damping) @ rhs
@@ -197,9 +201,7 @@ def impedance_qacc(gains: ImpedanceGains, u: ControlInputs, arm: int, damping: f
 
 def impedance_endpoint_acceleration(gains: ImpedanceGains, u: ControlInputs, arm: int):
     """Eq. 5 solved for the endpoint acceleration: X''_ll = -M_i^-1 (D_i e' + K_i e + A_el)."""
-    Mi = _diag3(gains.m_T[arm], gains.m_R[arm])
-    Di = _diag3(gains.c_T[arm], gains.c_R[arm])
-    Ki = _diag3(gains.k_T[arm], gains.k_R[arm])
+    Mi, Di, Ki = impedance_matrices(gains, arm)
     return -(Di * u.edot_ll[arm] + Ki * u.e_ll[arm] + u.A_el[arm]) / Mi
 
 
@@ -224,19 +226,26 @@ def base_body_frame(base_angle: jax.Array, generalized: jax.Array) -> jax.Array:
     return jnp.stack([c * fx + s * fy, -s * fx + c * fy, tz])
 
 
+def base_generalized_force(gains: BasePDGains, u: ControlInputs, layout) -> jax.Array:
+    """The bracket of Eq. 13 on the base rows (3,), world frame: H Q''_B + bias - F'.
+
+    Eq. 13 prints a minus before the bias bracket; derived from Eq. 10 (as for Eqs. 11-12)
+    it is a plus, which is what is implemented here.
+    """
+    g = u.H @ base_pd_qacc(gains, u, layout) + u.bias - u.passive
+    return g[layout.base_dofs]
+
+
 def paper_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
     """Eqs. 11-13 as the paper writes them: u_k = B_k^+ {H Q''_k + bias - F'}.
 
-    Returns ctrl in actuator order: base (u_Tx, u_Ty, u_Rz), then each arm's joint
-    torques. Eq. 13 prints a minus before the bias bracket; derived from Eq. 10 (as for
-    Eqs. 11-12) it is a plus, which is what is implemented here.
+    Returns ctrl in actuator order: base (u_Tx, u_Ty, u_Rz) from Eq. 13
+    (`base_generalized_force`), then each arm's joint torques.
     """
     lay = bundle.layout
     damping = bundle.scenario.controller.pinv_damping
     bias = u.bias - u.passive
-    parts = []
-    g_base = u.H @ base_pd_qacc(gains.base_pd, u, lay) + bias
-    parts.append(base_body_frame(u.base_angle, g_base[lay.base_dofs]))
+    parts = [base_body_frame(u.base_angle, base_generalized_force(gains.base_pd, u, lay))]
     for k in range(bundle.scenario.arms.n_arms):
         g_arm = u.H @ impedance_qacc(gains.impedance, u, k, damping) + bias
         parts.append(g_arm[lay.arm_dofs[k]])
@@ -256,9 +265,9 @@ def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle)
     damping = bundle.scenario.controller.pinv_damping
     n_arms = bundle.scenario.arms.n_arms
     bias = u.bias - u.passive
-    g_base = u.H @ base_pd_qacc(gains.base_pd, u, lay) + bias
+    g_base = base_generalized_force(gains.base_pd, u, lay)
     nv = u.H.shape[0]
-    base_force = jnp.zeros(nv, u.H.dtype).at[lay.base_dofs].set(g_base[lay.base_dofs])
+    base_force = jnp.zeros(nv, u.H.dtype).at[lay.base_dofs].set(g_base)
     arm_dofs = lay.arm_dofs.reshape(-1)
     J_all = u.J_ll.reshape(n_arms * 3, nv)
     # H^-1 applied to the arm selection matrix and to the known forces, in one solve.
@@ -274,7 +283,7 @@ def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle)
                                for k in range(n_arms)])
     b = xdd_des - u.Jdot_qdot.reshape(-1) - J_all @ sol[:, -1]
     tau = damped_pinv(A, damping) @ b
-    return jnp.concatenate([base_body_frame(u.base_angle, g_base[lay.base_dofs]), tau])
+    return jnp.concatenate([base_body_frame(u.base_angle, g_base), tau])
 
 
 def controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
