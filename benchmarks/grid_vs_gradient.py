@@ -2,47 +2,81 @@
 
     python benchmarks/grid_vs_gradient.py --out benchmarks/results            # GPU scale
     python benchmarks/grid_vs_gradient.py --dense 5 --random 35,175 \\
-        --iterations 10 --multistart 0 --out DIR                               # CPU scale
+        --iterations 10 --random-starts 0 --out DIR                            # CPU scale
 
 Objective everywhere: the tuner's (Eq. 15's J plus the Section 4.1 penalties of
-`tune.make_objective`), at the scenario's nominal target state, full duration unless
---duration is given.
+`tune.make_objective`) at the scenario's nominal target state, full duration unless
+--duration is given. Two search spaces (--spaces):
 
-- Grid: Table 2, then grids of the same family (m_T log-spaced over 2.5-200, c/m over
-  50-100, k/m over 0.05-1.5, rotational gains 10x translational, as in Table 2) with
-  about 5x, 25x, 125x its 35 points, and random search (log-uniform over the same box)
-  with the same budgets. Each is one batched forward evaluation.
-- Gradient: single starts from the scenario's default gains and from the worst and the
-  best Table 2 sets (by the objective), and a multi-start batch of random starts, each
-  tuned with Adam (`tune.Tuner`, forward or reverse mode).
-- Cost axes: rollout evaluations, where one gradient iteration counts as its measured
-  wall time over one forward evaluation of the same batch shape, and wall time.
-- Robust part: the fraction of the Table 3 layout that passes for the grid's best set and
-  for the gradient-tuned set (`sweep.run_applicability`).
+- "impedance": the six Impedance gains that Table 2 varies, base PD fixed at the
+  scenario's values. Grids: Table 2, then grids of the same family (m_T log-spaced over
+  2.5-200, c/m over 50-100, k/m over 0.05-1.5, rotational gains 10x translational, as in
+  Table 2) with about 5x, 25x, 125x its 35 points; random search, log-uniform over the
+  same box, with the same budgets.
+- "impedance+pd": the same six gains and the four base PD gains (Eq. 8) that the paper
+  fixed. Grids: Table 2 crossed with a 5 x 5 grid of (K_p, K_d), the translational and
+  rotational values tied; random search over the impedance box times K_p in 1-200 s^-2
+  and K_d in 1-40 s^-1, each of the four drawn on its own.
 
-Writes grid_vs_gradient-<device>-<date>.json, .md and .png under --out.
+Gradient search in each space: Adam (`tune.Tuner`, forward or reverse mode) from the
+scenario's default gains, from the worst and the best Table 2 set (by the objective) and
+from --random-starts random sets of the space's box, all in one vmapped batch; each start
+is reported on its own and the random starts together as a multi-start batch.
+
+Cost axes:
+- rollout evaluations. A grid point is one. A gradient iteration of one start counts as
+  its measured cost in forward rollouts at the same batch shape: the wall time of one
+  tuning iteration of the S-start batch over the wall time of one forward evaluation of
+  S gain sets (both compiled, both on this device). The JSON also holds the harsher
+  count against the grid's large forward batch, which a GPU runs far more efficiently.
+- wall time after compilation (compile times are recorded apart). The starts of a space
+  share one batch, so each is shown with the batch's wall time.
+
+Robust part: the fraction of the Table 3 layout passing for the grid's best set and for
+the best gradient-tuned set of each space (`sweep.run_applicability`).
+
+Each finished section (a grid, a search space's gradient batch, the robust maps) is saved
+at once under --work; a rerun with the same arguments skips it, so an interrupted run, or
+one spread over several sessions, loses no finished work. The report
+(grid_vs_gradient-<device>-<date>[-<tag>].json, .md and .png under --out) is written from
+whatever sections exist.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import itertools
 import json
 import math
+import os
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-GAINS = ("m_T", "c_T", "k_T", "m_R", "c_R", "k_R")
-BOX = {"m_T": (2.5, 200.0), "c_over_m": (50.0, 100.0), "k_over_m": (0.05, 1.5)}
+IMPEDANCE = ("m_T", "c_T", "k_T", "m_R", "c_R", "k_R")
+BASE_PD = ("kp_T", "kp_R", "kd_T", "kd_R")
+GAINS = IMPEDANCE + BASE_PD
+BOX = {"m_T": (2.5, 200.0), "c_over_m": (50.0, 100.0), "k_over_m": (0.05, 1.5),
+       "kp": (1.0, 200.0), "kd": (1.0, 40.0)}
+SPACES = {"impedance": {"tune_base_pd": False}, "impedance+pd": {"tune_base_pd": True}}
+
+
+# ---------------------------------------------------------------------------------------
+# Gain sets (rows of GAINS, numpy)
+
+
+def with_base_pd(impedance_rows: np.ndarray, base_pd: tuple[float, float, float, float]):
+    """(n, 10) rows: (n, 6) impedance rows with one base PD set appended."""
+    pd = np.broadcast_to(np.asarray(base_pd, float), (len(impedance_rows), 4))
+    return np.concatenate([np.asarray(impedance_rows, float), pd], -1)
 
 
 def family_grid(n_points: int) -> np.ndarray:
-    """About n_points sets (n, 6) of Table 2's family: log-spaced m_T x c/m x k/m."""
+    """About n_points impedance sets (n, 6) of Table 2's family: log-spaced m_T x c/m x
+    k/m, rotational gains 10x translational."""
     n_c = max(2, round((n_points / 17.5) ** (1 / 3)))
     n_m = max(4, round((n_points / n_c) ** 0.5 * 0.55))
     n_k = max(7, round(n_points / (n_m * n_c)))
@@ -53,214 +87,489 @@ def family_grid(n_points: int) -> np.ndarray:
     return np.array([(a, b, d, 10 * a, 10 * b, 10 * d) for a, b, d in rows])
 
 
-def random_sets(n: int, seed: int) -> np.ndarray:
+def pd_cross_grid(impedance_rows: np.ndarray, n_kp: int = 5, n_kd: int = 5) -> np.ndarray:
+    """Every impedance row with every (K_p, K_d) of an n_kp x n_kd log grid over the PD
+    box, translational and rotational values tied: (n * n_kp * n_kd, 10)."""
+    kps, kds = np.geomspace(*BOX["kp"], n_kp), np.geomspace(*BOX["kd"], n_kd)
+    return np.concatenate([with_base_pd(impedance_rows, (kp, kp, kd, kd))
+                           for kp in kps for kd in kds])
+
+
+def random_sets(n: int, seed: int, base_pd: tuple | None) -> np.ndarray:
+    """n log-uniform sets (n, 10) over the family box; with base_pd None the four PD
+    gains are drawn too (K_p in BOX["kp"], K_d in BOX["kd"]), else they are base_pd."""
     rng = np.random.default_rng(seed)
-    u = lambda lo_hi: np.exp(rng.uniform(*np.log(lo_hi), n))  # noqa: E731
-    m, c, k = u(BOX["m_T"]), u(BOX["c_over_m"]), u(BOX["k_over_m"])
-    return np.stack([m, m * c, m * k, 10 * m, 10 * m * c, 10 * m * k], -1)
+
+    def draw(lo_hi, size=n):
+        return np.exp(rng.uniform(*np.log(lo_hi), size))
+
+    m, c, k = draw(BOX["m_T"]), draw(BOX["c_over_m"]), draw(BOX["k_over_m"])
+    imp = np.stack([m, m * c, m * k, 10 * m, 10 * m * c, 10 * m * k], -1)
+    if base_pd is not None:
+        return with_base_pd(imp, base_pd)
+    kp, kd = draw(BOX["kp"], (n, 2)), draw(BOX["kd"], (n, 2))
+    return np.concatenate([imp, kp, kd], -1)
+
+
+def bucket(n: int, largest: int) -> int:
+    """The batch a set of n rows runs in: the next power of two up to 1024, then the next
+    multiple of 1024, at most `largest`; a few compiled shapes then serve every size
+    without padding 35 rows to thousands, or 4375 to 8192."""
+    n = max(n, 1)
+    size = 1 << math.ceil(math.log2(n)) if n <= 1024 else 1024 * math.ceil(n / 1024)
+    return min(largest, size)
+
+
+# ---------------------------------------------------------------------------------------
+# Accounting (pure, tested)
+
+
+def best_passing(loss: np.ndarray, J: np.ndarray, passed: np.ndarray) -> tuple[float, float, int]:
+    """(objective, J, index) of the best passing set, or of the best set if none passes;
+    NaN objectives never win."""
+    idx = np.flatnonzero(passed) if passed.any() else np.arange(len(loss))
+    finite = idx[np.isfinite(loss[idx])]
+    if not finite.size:
+        return math.inf, math.nan, -1
+    i = int(finite[np.argmin(loss[finite])])
+    return float(loss[i]), float(J[i]), i
+
+
+def best_so_far(loss: np.ndarray, passed: np.ndarray) -> np.ndarray:
+    """(K,) the best objective among passing iterates up to each iteration, over the
+    starts of a (K, S) history; inf until one passes (NaN iterates ignored)."""
+    masked = np.where(passed & np.isfinite(loss), loss, np.inf)
+    return np.minimum.accumulate(masked.min(axis=1))
+
+
+def first_reaching(curve: np.ndarray, evaluations: np.ndarray, level: float) -> float:
+    """Evaluations at which a best-so-far curve first reaches <= level (NaN if never)."""
+    hit = np.flatnonzero(curve <= level)
+    return float(evaluations[hit[0]]) if hit.size else math.nan
+
+
+# ---------------------------------------------------------------------------------------
+# Sections
 
 
 class Evaluator:
-    """The tuner's objective on a batch of gain sets, forward only, one compile per size."""
+    """The tuner's objective on rows of GAINS, forward only, one compile per batch size.
 
-    def __init__(self, tuner, scenario, ics, batch: int):
+    The untuned gains come from each row's own `Gains`, so one evaluator scores sets of
+    either search space (the base PD columns are honoured even when they are not tuned).
+    """
+
+    def __init__(self, tuner, scenario, ics, largest_batch: int):
+        import jax
+
         from diffcapture.control import make_gains, stack_gains
 
-        self.tuner, self.scenario, self.ics, self.batch = tuner, scenario, ics, batch
-        self._make = lambda row: make_gains(scenario, dict(zip(GAINS, map(float, row))),
-                                            dtype=tuner.dtype)
+        self.tuner, self.ics, self.largest = tuner, ics, largest_batch
+        self._make = lambda r: make_gains(scenario, dict(zip(IMPEDANCE, map(float, r[:6]))),
+                                          dict(zip(BASE_PD, map(float, r[6:]))),
+                                          dtype=tuner.dtype)
         self._stack = stack_gains
         self._f = jax.jit(jax.vmap(tuner.objective, in_axes=(0, 0, None)))
-        self.seconds_per_batch = None
+        self._compiled: dict[int, object] = {}
+        self.compile_s: dict[int, float] = {}
+        self.batch_s: dict[int, float] = {}
 
-    def __call__(self, sets: np.ndarray) -> dict[str, np.ndarray]:
+    def __call__(self, rows: np.ndarray, size: int | None = None) -> dict[str, np.ndarray]:
+        """Objective, J and pass flag of every row, in batches of `size` (default: the
+        bucket of len(rows)), and run_s, the wall time of the batches without any
+        compilation; the fastest wall time of each batch size is kept in batch_s."""
+        import jax
+
+        size = size or bucket(len(rows), self.largest)
         out = {"loss": [], "J": [], "passed": []}
-        for lo in range(0, len(sets), self.batch):
-            chunk = sets[lo:lo + self.batch]
-            pad = np.concatenate([chunk, np.repeat(chunk[-1:], self.batch - len(chunk), 0)])
+        run_s = 0.0
+        for lo in range(0, len(rows), size):
+            chunk = rows[lo:lo + size]
+            pad = np.concatenate([chunk, np.repeat(chunk[-1:], size - len(chunk), 0)])
             gains = self._stack([self._make(r) for r in pad])
             params = self.tuner.space.encode(jax.device_get(gains))
+            if size not in self._compiled:
+                t0 = time.perf_counter()
+                self._compiled[size] = self._f.lower(params, gains, self.ics).compile()
+                self.compile_s[size] = time.perf_counter() - t0
             t0 = time.perf_counter()
-            loss, aux = jax.block_until_ready(self._f(params, gains, self.ics))
+            loss, aux = jax.block_until_ready(self._compiled[size](params, gains, self.ics))
             dt = time.perf_counter() - t0
-            if self.seconds_per_batch is None or dt < self.seconds_per_batch:
-                self.seconds_per_batch = dt
+            run_s += dt
+            self.batch_s[size] = min(dt, self.batch_s.get(size, math.inf))
             keep = len(chunk)
-            out["loss"].append(np.asarray(loss)[:keep])
-            out["J"].append(np.asarray(aux["J"])[:keep])
+            out["loss"].append(np.asarray(loss, float)[:keep])
+            out["J"].append(np.asarray(aux["J"], float)[:keep])
             out["passed"].append(np.asarray(aux["pass_fraction"])[:keep] >= 1.0)
-        return {k: np.concatenate(v) for k, v in out.items()}
+        return {**{k: np.concatenate(v) for k, v in out.items()}, "run_s": run_s}
 
 
-def best_passing(ev: dict[str, np.ndarray]) -> tuple[float, float]:
-    """(best objective among passing sets, its J) or (best objective overall, J) if none."""
-    idx = np.flatnonzero(ev["passed"]) if ev["passed"].any() else np.arange(len(ev["loss"]))
-    i = idx[np.nanargmin(ev["loss"][idx])]
-    return float(ev["loss"][i]), float(ev["J"][i])
+class Sections:
+    """Finished sections, one JSON file each, written atomically under one folder."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def _path(self, name: str) -> Path:
+        return self.folder / ("".join(ch if ch.isalnum() else "_" for ch in name) + ".json")
+
+    def get(self, name: str):
+        p = self._path(name)
+        return json.loads(p.read_text()) if p.exists() else None
+
+    def put(self, name: str, value) -> None:
+        tmp = self._path(name).with_suffix(".tmp")
+        tmp.write_text(json.dumps(value, indent=1))
+        os.replace(tmp, self._path(name))
+
+    def run(self, name: str, make):
+        """The section's saved value, or make() saved now."""
+        done = self.get(name)
+        if done is not None:
+            print(f"{name}: finished earlier, reused", flush=True)
+            return done
+        value = make()
+        self.put(name, value)
+        print(json.dumps({k: v for k, v in value.items()
+                          if k not in ("objective_all", "starts", "iteration_s")}), flush=True)
+        return value
+
+
+def grid_section(ev: Evaluator, space: str, method: str, rows: np.ndarray) -> dict:
+    """One batched forward evaluation of a grid or random search (wall time without
+    compilation, like the gradient's)."""
+    e = ev(rows)
+    wall = e["run_s"]
+    loss, J, i = best_passing(e["loss"], e["J"], e["passed"])
+    return {"space": space, "method": method, "kind": "grid", "evaluations": len(rows),
+            "wall_s": wall, "batch": bucket(len(rows), ev.largest),
+            "best_objective": loss, "best_J": J, "passes": bool(e["passed"].any()),
+            "n_passing": int(e["passed"].sum()),
+            "best_gains": dict(zip(GAINS, map(float, rows[i]))) if i >= 0 else None,
+            "objective_all": e["loss"].tolist()}
+
+
+def gradient_section(tuner, ev: Evaluator, ics, scenario, space: str,
+                     starts: dict[str, np.ndarray]) -> dict:
+    """One vmapped tuning batch of every start, with per-start best-so-far curves and
+    the measured cost of an iteration in forward rollouts of the same batch shape."""
+    from diffcapture.control import make_gains, stack_gains
+
+    names, rows = list(starts), np.stack(list(starts.values()))
+    gains = stack_gains([make_gains(scenario, dict(zip(IMPEDANCE, r[:6])),
+                                    dict(zip(BASE_PD, r[6:])), dtype=tuner.dtype)
+                         for r in rows])
+    def progress(k, m):
+        print(f"  {space}: iteration {k}, best objective of the batch "
+              f"{np.nanmin(np.asarray(m['loss'])):.5g}", flush=True)
+
+    res = tuner.run(gains, ics, progress=progress)
+    h = res.history
+    S, K = len(rows), h["loss"].shape[0]
+    for _ in range(2):  # the fastest of two, like the iterations' median
+        ev(rows, size=S)
+    per_iter = float(np.median(res.iteration_s))
+    per_start = per_iter / ev.batch_s[S]
+    big = max(ev.batch_s)
+    per_start_vs_big = per_iter / S / (ev.batch_s[big] / big)
+    passed = h["pass_fraction"] >= 1
+    out = []
+    for i, name in enumerate(names):
+        curve = best_so_far(h["loss"][:, i:i + 1], passed[:, i:i + 1])
+        ok = np.isfinite(h["loss"][:, i])
+        good = np.where(passed[:, i] & ok, h["loss"][:, i], np.inf)
+        k = int(np.argmin(good)) if np.isfinite(good).any() else (
+            int(np.nanargmin(h["loss"][:, i])) if ok.any() else 0)
+        out.append({
+            "name": name, "start_gains": dict(zip(GAINS, map(float, rows[i]))),
+            "curve_objective": curve.tolist(), "best_iteration": k,
+            "best_objective": float(curve[-1]) if np.isfinite(curve[-1]) else float(
+                h["loss"][k, i]),
+            "best_J": float(h["J"][k, i]), "passes": bool(passed[:, i].any()),
+            "tuned_gains": full_gains(res, i, k), "message": res.messages[i]})
+    return {"space": space, "kind": "gradient", "gradient": tuner.options.gradient,
+            "tuned": list(res.space.names), "starts": out, "iterations": K,
+            "batch_starts": S, "compile_s": res.compile_s, "iteration_s": res.iteration_s,
+            "wall_s": float(np.sum(res.iteration_s)), "forward_batch_s_same_shape": ev.batch_s[S],
+            "rollouts_per_iteration_per_start": per_start,
+            "grid_batch": big, "rollouts_per_iteration_per_start_vs_grid_batch": per_start_vs_big}
+
+
+def full_gains(res, start: int, iteration: int) -> dict[str, float]:
+    """All ten gains of one start at one iteration (arm 1's impedance: the spaces here
+    share one set between the arms)."""
+    g = res.gains_at(start, iteration)
+    out = {f: float(np.asarray(getattr(g.impedance, f))[0]) for f in IMPEDANCE}
+    out.update({f: float(np.asarray(getattr(g.base_pd, f))) for f in BASE_PD})
+    return out
+
+
+RANDOM_START = "random start"
+
+
+def gradient_runs(section: dict) -> list[dict]:
+    """Report rows of one gradient section: each named start alone, and the random
+    starts together as one multi-start batch (the best over them at each iteration)."""
+    per, K = section["rollouts_per_iteration_per_start"], section["iterations"]
+    named = [s for s in section["starts"] if not s["name"].startswith(RANDOM_START)]
+    rand = [s for s in section["starts"] if s["name"].startswith(RANDOM_START)]
+
+    def row(method, n_starts, curve, best, passes):
+        evals = per * n_starts * np.arange(1, K + 1)
+        return {"space": section["space"], "method": method, "kind": "gradient",
+                "evaluations": float(evals[-1]), "wall_s": section["wall_s"],
+                "best_objective": float(curve[-1]), "best_J": best["best_J"],
+                "passes": passes, "curve_objective": list(map(float, curve)),
+                "curve_evaluations": evals.tolist(), "tuned_gains": best["tuned_gains"]}
+
+    rows = [row(f"gradient: {s['name']}", 1, np.array(s["curve_objective"]), s, s["passes"])
+            for s in named]
+    if rand:
+        curves = np.array([s["curve_objective"] for s in rand])
+        best = rand[int(np.argmin(curves[:, -1]))]
+        rows.append(row(f"gradient: {len(rand)} random starts", len(rand), curves.min(0),
+                        best, any(s["passes"] for s in rand)))
+    return rows
+
+
+# ---------------------------------------------------------------------------------------
+# Main
+
+
+def _args():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spaces", default="impedance,impedance+pd",
+                    help="comma-separated search spaces: " + ", ".join(SPACES))
+    ap.add_argument("--dense", default="5,25,125", help="family grid sizes as multiples of 35")
+    ap.add_argument("--random", default="35,175,875,4375", help="random-search budgets")
+    ap.add_argument("--iterations", type=int, default=15)
+    ap.add_argument("--random-starts", type=int, default=8,
+                    help="random starts tuned in the same batch as the named ones")
+    ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
+    ap.add_argument("--lr", type=float, default=0.1,
+                    help="Adam's initial step in log-gain space (cosine schedule)")
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--batch", type=int, default=None,
+                    help="largest forward batch (default 64 on CPU, 8192 on GPU)")
+    ap.add_argument("--sections", default="grids,gradient,robust",
+                    help="which sections to run (comma-separated, of grids, gradient, "
+                         "robust); the report uses every section finished so far")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tag", default="", help="suffix of the report's file names")
+    ap.add_argument("--work", default="runs/grid_vs_gradient",
+                    help="folder of finished sections (a rerun resumes from it)")
+    ap.add_argument("--out", default="benchmarks/results")
+    return ap.parse_args()
+
+
+def _key(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:10]
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--dense", default="5,25,125", help="grid sizes as multiples of 35")
-    ap.add_argument("--random", default="35,175,875,4375", help="random-search budgets")
-    ap.add_argument("--iterations", type=int, default=30)
-    ap.add_argument("--multistart", type=int, default=8, help="random starts in one batch")
-    ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
-    ap.add_argument("--lr", type=float, default=0.05)
-    ap.add_argument("--duration", type=float, default=None)
-    ap.add_argument("--batch", type=int, default=None, help="forward batch (default 64 CPU, "
-                    "4375 GPU)")
-    ap.add_argument("--no-robust", action="store_true")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="benchmarks/results")
-    args = ap.parse_args()
+    args = _args()
+    import jax
+    import jax.numpy as jnp
 
     from diffcapture import Scenario, TargetInitialState, build_model, sweep
-    from diffcapture.control import stack_gains
-    from diffcapture.control import make_gains
     from diffcapture.tune import TuneOptions, Tuner
+
+    spaces = [s for s in args.spaces.split(",") if s]
+    wanted = {s for s in args.sections.split(",") if s}
+    for name, given, allowed in (("--spaces", spaces, SPACES),
+                                 ("--sections", wanted, ("grids", "gradient", "robust"))):
+        bad = [s for s in given if s not in allowed]
+        if bad:
+            raise SystemExit(f"{name}: {bad[0]!r} is not one of {', '.join(allowed)}")
 
     scenario = Scenario()
     bundle = build_model(scenario)
-    options = TuneOptions(iterations=args.iterations, learning_rate=args.lr,
-                          duration=args.duration, gradient=args.gradient, schedule="cosine")
-    tuner = Tuner(bundle, options)
-    ics = jax.tree_util.tree_map(lambda x: jnp.atleast_1d(x),
-                                 TargetInitialState.from_scenario(scenario, tuner.dtype))
-    batch = args.batch or (64 if jax.default_backend() == "cpu" else 4375)
-    ev = Evaluator(tuner, scenario, ics, batch)
-    t_start = time.perf_counter()
-    ev(np.array([[10.0, 500.0, 0.5, 100.0, 5000.0, 5.0]]))  # compile
-    compile_forward_s = time.perf_counter() - t_start
-    table2 = sweep.table2_grid(scenario)
-    t2 = np.array([[table2.row(i)[g] for g in GAINS] for i in range(len(table2))])
-
-    runs = []
-
-    def grid_run(name, sets):
-        t0 = time.perf_counter()
-        e = ev(sets)
-        wall = time.perf_counter() - t0
-        loss, J = best_passing(e)
-        runs.append({"method": name, "evaluations": len(sets), "wall_s": wall,
-                     "best_objective": loss, "best_J": J, "passes": bool(e["passed"].any()),
-                     "n_passing": int(e["passed"].sum())})
-        print(json.dumps(runs[-1]), flush=True)
-        return e
-
-    e_t2 = grid_run("grid: Table 2", t2)
-    for f in (int(x) for x in args.dense.split(",") if x):
-        grid_run(f"grid: Table 2 family, ~{f}x", family_grid(35 * f))
-    for n in (int(x) for x in args.random.split(",") if x):
-        grid_run(f"random search, {n}", random_sets(n, args.seed))
-    per_forward = ev.seconds_per_batch  # one batch of `batch` rollouts
-
-    order = np.argsort(e_t2["loss"])
-    start_sets = {"scenario default": tuple(getattr(scenario.impedance, g) for g in GAINS),
-                  f"worst Table 2 (set {order[-1] + 1})": tuple(t2[order[-1]]),
-                  f"best Table 2 (set {order[0] + 1})": tuple(t2[order[0]])}
-    def tune_run(name, rows):
-        gains = stack_gains([make_gains(scenario, dict(zip(GAINS, r)), dtype=tuner.dtype)
-                             for r in rows])
-        res = tuner.run(gains, ics)
-        wall = float(np.sum(res.iteration_s))  # after compilation, like the grids
-        h = res.history
-        per_iter = float(np.median(res.iteration_s))
-        # One gradient iteration of S starts, in forward evaluations of one environment:
-        # its wall time over the forward batch's, times the forward batch size, over S.
-        eq = per_iter / per_forward * batch / len(rows) if per_forward else float("nan")
-        passing = h["pass_fraction"] >= 1
-        # As for the grids: the best passing set, or the best of all when none passes.
-        loss = np.where(passing, h["loss"], np.inf) if passing.any() else h["loss"]
-        best_so_far = np.minimum.accumulate(np.nanmin(loss, axis=1))
-        k_best = int(np.argmin(best_so_far))
-        i_best = int(np.nanargmin(loss[k_best]))
-        runs.append({"method": f"gradient: {name}", "starts": len(rows),
-                     "iterations": int(h["loss"].shape[0]), "wall_s": wall,
-                     "compile_s": res.compile_s, "iteration_s": per_iter,
-                     "rollouts_per_iteration_per_start": eq,
-                     "evaluations": eq * len(rows) * h["loss"].shape[0],
-                     "best_objective": float(best_so_far[-1]),
-                     "best_J": float(h["J"][k_best, i_best]),
-                     "passes": bool(passing.any()),
-                     "curve_objective": best_so_far.tolist(),
-                     "curve_evaluations": (eq * len(rows) * np.arange(1, len(best_so_far) + 1)).tolist(),
-                     "tuned_gains": dict(zip(GAINS, map(float, h["gains"][k_best, i_best, :6])))})
-        print(json.dumps({k: v for k, v in runs[-1].items() if not k.startswith("curve")}),
-              flush=True)
-        return runs[-1]
-
-    single = [tune_run(name, [row]) for name, row in start_sets.items()]
-    if args.multistart:
-        tune_run(f"{args.multistart} random starts", list(random_sets(args.multistart,
-                                                                      args.seed + 1)))
-
-    robust = None
-    if not args.no_robust:
-        best_grid = t2[order[0]]
-        best_grad = min(single, key=lambda r: r["best_objective"])["tuned_gains"]
-        sets = [("grid best", dict(zip(GAINS, map(float, best_grid)))), ("gradient", best_grad)]
-        pd = {k: getattr(scenario.base_pd, k) for k in ("kp_T", "kp_R", "kd_T", "kd_R")}
-        sets = [(n, {**g, **pd}) for n, g in sets]
-        r = sweep.run_applicability(sets, scenario, sweep.table3_layout(),
-                                    duration=args.duration)
-        frac = r.cube(r.evaluation.passed).reshape(len(sets), -1).mean(1)
-        robust = {name: float(f) for (name, _), f in zip(sets, frac)}
-        print(json.dumps({"table3_pass_fraction": robust}), flush=True)
-
     dev = jax.devices()[0]
-    target_J = runs[0]["best_objective"]
-    result = {"benchmark": "grid vs gradient search", "device": dev.device_kind,
-              "platform": dev.platform, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-              "jax": jax.__version__, "dtype": str(np.dtype(tuner.dtype)),
-              "duration_s": args.duration or scenario.simulation.duration,
-              "forward_batch": batch, "compile_forward_s": compile_forward_s,
-              "forward_batch_s": per_forward, "table2_best_objective": target_J,
-              "runs": runs, "table3_pass_fraction": robust, "args": vars(args)}
+    dtype = str(np.dtype(jnp.result_type(float)))
+    largest = args.batch or (64 if dev.platform == "cpu" else 8192)
+    card = dev.device_kind.replace(" ", "-")
+    # Grids depend on the device, precision, horizon and seed; the gradient sections and
+    # the robust maps that use their results also on the tuning settings.
+    grid_key = _key(card, dtype, args.duration, args.seed)
+    grad_key = _key(card, dtype, args.duration, args.seed, args.iterations,
+                    args.random_starts, args.gradient, args.lr)
+    grid_sections = Sections(Path(args.work) / f"grids-{card}-{grid_key}")
+    grad_sections = Sections(Path(args.work) / f"gradient-{card}-{grad_key}")
+    print(f"sections under {grid_sections.folder} and {grad_sections.folder}", flush=True)
+
+    def tuner_for(space):
+        opts = TuneOptions(iterations=args.iterations, learning_rate=args.lr,
+                           duration=args.duration, gradient=args.gradient,
+                           schedule="cosine", **SPACES[space])
+        return Tuner(bundle, opts)
+
+    tuner6 = tuner_for("impedance")
+    ics = jax.tree_util.tree_map(jnp.atleast_1d,
+                                 TargetInitialState.from_scenario(scenario, tuner6.dtype))
+    ev = Evaluator(tuner6, scenario, ics, largest)
+
+    default_pd = tuple(getattr(scenario.base_pd, f) for f in BASE_PD)
+    default_row = np.array([getattr(scenario.impedance, f) for f in IMPEDANCE] + list(default_pd))
+    table2 = sweep.table2_grid(scenario)
+    t2 = with_base_pd(np.array([[table2.row(i)[g] for g in IMPEDANCE]
+                                for i in range(len(table2))]), default_pd)
+
+    # Table 2 runs whenever anything runs: the other sections need its ranking.
+    t2_run = grid_sections.run("impedance/grid: Table 2",
+                               lambda: grid_section(ev, "impedance", "grid: Table 2", t2))
+    if "grids" in wanted:
+        for space in spaces:
+            if space == "impedance":
+                plans = [(f"grid: Table 2 family, ~{f}x",
+                          with_base_pd(family_grid(35 * f), default_pd))
+                         for f in (int(x) for x in args.dense.split(",") if x)]
+            else:
+                plans = [("grid: Table 2 x base PD 5x5", pd_cross_grid(t2[:, :6]))]
+            pd = default_pd if space == "impedance" else None
+            plans += [(f"random search, {n}", random_sets(n, args.seed, pd))
+                      for n in (int(x) for x in args.random.split(",") if x)]
+            for method, rows in plans:
+                grid_sections.run(f"{space}/{method}", lambda space=space, method=method,
+                                  rows=rows: grid_section(ev, space, method, rows))
+
+    objective = np.array(t2_run["objective_all"], float)
+    order = np.argsort(np.where(np.isfinite(objective), objective, np.inf))
+    if "gradient" in wanted:
+        for space in spaces:
+            starts = {"scenario default": default_row,
+                      f"worst Table 2 (set {order[-1] + 1})": t2[order[-1]],
+                      f"best Table 2 (set {order[0] + 1})": t2[order[0]]}
+            pd = default_pd if space == "impedance" else None
+            for j, r in enumerate(random_sets(args.random_starts, args.seed + 1, pd)):
+                starts[f"{RANDOM_START} {j + 1}"] = r
+            grad_sections.run(f"{space}/gradient", lambda space=space, starts=starts:
+                              gradient_section(tuner_for(space), ev, ics, scenario, space,
+                                               starts))
+
+    if "robust" in wanted:
+        def robust():
+            sets = [("grid best (Table 2)", dict(zip(GAINS, map(float, t2[order[0]]))))]
+            for space in spaces:
+                g = grad_sections.get(f"{space}/gradient")
+                if g is not None:
+                    best = min(g["starts"], key=lambda s: s["best_objective"])
+                    sets.append((f"gradient best ({space})", best["tuned_gains"]))
+            r = sweep.run_applicability(sets, scenario, sweep.table3_layout(),
+                                        duration=args.duration)
+            frac = r.cube(r.evaluation.passed).reshape(len(sets), -1).mean(1)
+            return {"kind": "robust", "layout": "Table 3",
+                    "pass_fraction": {n: float(f) for (n, _), f in zip(sets, frac)},
+                    "gains": dict(sets)}
+        grad_sections.run("robust", robust)
+
+    report(args, grid_sections, grad_sections, spaces, dev, dtype, ev)
+
+
+def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, dtype,
+           ev: Evaluator) -> None:
+    """JSON, Markdown and PNG from every finished section."""
+    import jax
+
+    sections = [json.loads(p.read_text()) for p in sorted(grid_sections.folder.glob("*.json"))]
+    t2 = grid_sections.get("impedance/grid: Table 2")
+    target = t2["best_objective"]
+    runs = [t2]
+    gradient = {}
+    for space in spaces:
+        runs += sorted((v for v in sections if v["space"] == space
+                        and v["method"] != "grid: Table 2"),
+                       key=lambda v: (not v["method"].startswith("grid"), v["evaluations"]))
+        gradient[space] = grad_sections.get(f"{space}/gradient")
+        if gradient[space] is not None:
+            runs += gradient_runs(gradient[space])
+    best_grid = min((r for r in runs if r["kind"] == "grid"), key=lambda r: r["best_objective"])
+    for r in runs:
+        r["vs_table2_best"] = (r["best_objective"] - target) / target
+        if r["kind"] == "gradient":
+            r["evaluations_to_reach_best_grid"] = first_reaching(
+                np.array(r["curve_objective"]), np.array(r["curve_evaluations"]),
+                best_grid["best_objective"])
+    robust = grad_sections.get("robust")
+    result = {
+        "benchmark": "grid vs gradient search", "device": dev.device_kind,
+        "platform": dev.platform,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+        "jax": jax.__version__, "dtype": dtype, "duration_s": args.duration,
+        "table2_best_objective": target,
+        "best_grid": {k: best_grid[k] for k in ("space", "method", "evaluations",
+                                                "best_objective", "best_gains")},
+        "forward_compile_s_by_batch": ev.compile_s, "forward_batch_s_by_batch": ev.batch_s,
+        "gradient_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g else None)
+                              for s, g in gradient.items()},
+        "runs": [{k: v for k, v in r.items() if k != "objective_all"} for r in runs],
+        "robust": robust, "args": vars(args)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = f"grid_vs_gradient-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
-    (out / f"{stem}.json").write_text(json.dumps(result, indent=1))
-    lines = [f"# Grid vs gradient search ({dev.device_kind}, {datetime.date.today()})", "",
-             "| method | rollout evaluations | wall s | best objective (J + penalty) | J | "
-             "passes | vs best Table 2 |", "|---|---:|---:|---:|---:|---|---:|"]
+    stem += f"-{args.tag}" if args.tag else ""
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
+    lines = [f"# Grid vs gradient search ({dev.device_kind}, {datetime.date.today()}, {dtype})",
+             "", "| space | method | rollout evaluations | wall s | best objective (J + "
+             "penalty) | J | passes | vs best Table 2 | evaluations to reach the best grid |",
+             "|---|---|---:|---:|---:|---:|---|---:|---:|"]
     for r in runs:
-        rel = (r["best_objective"] - target_J) / target_J if math.isfinite(r["best_objective"]) else float("nan")
-        lines.append(f"| {r['method']} | {r['evaluations']:.0f} | {r['wall_s']:.1f} | "
-                     f"{r['best_objective']:.4g} | {r['best_J']:.4g} | {r['passes']} | "
-                     f"{100 * rel:+.1f} % |")
+        reach = r.get("evaluations_to_reach_best_grid")
+        reach = "" if reach is None else ("never" if math.isnan(reach) else f"{reach:.0f}")
+        lines.append(f"| {r['space']} | {r['method']} | {r['evaluations']:.0f} | "
+                     f"{r['wall_s']:.1f} | {r['best_objective']:.4g} | {r['best_J']:.4g} | "
+                     f"{r['passes']} | {100 * r['vs_table2_best']:+.1f} % | {reach} |")
+    lines += ["", f"Best grid: {best_grid['method']} ({best_grid['space']}), objective "
+              f"{best_grid['best_objective']:.4g} from {best_grid['evaluations']} rollouts."]
+    for s, g in gradient.items():
+        if g:
+            lines.append(
+                f"Gradient iteration ({s}, {len(g['tuned'])} gains, {g['gradient']} mode, "
+                f"{g['batch_starts']} starts in one batch): {np.median(g['iteration_s']):.2f} s, "
+                f"{g['rollouts_per_iteration_per_start']:.2f} rollouts a start at the same "
+                f"batch shape, {g['rollouts_per_iteration_per_start_vs_grid_batch']:.0f} "
+                f"against the forward batch of {g['grid_batch']}.")
     if robust:
-        lines += ["", "Table 3 layout, fraction of cells passing: " +
-                  ", ".join(f"{k} {v:.2f}" for k, v in robust.items())]
+        lines += ["", "Table 3 layout, fraction of cells passing: " + ", ".join(
+            f"{k} {v:.2f}" for k, v in robust["pass_fraction"].items())]
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
-    _plot(runs, target_J, out / f"{stem}.png")
+    _plot(runs, target, best_grid["best_objective"], out / f"{stem}.png")
     print("\n".join(lines))
 
 
-def _plot(runs, target_J, path) -> None:
+def _plot(runs, target, best_grid, path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 5))
+    markers = {"impedance": "o", "impedance+pd": "^"}
     for r in runs:
-        if "curve_objective" in r:
-            a.plot(r["curve_evaluations"], r["curve_objective"], marker=".", label=r["method"])
-            b.plot(np.linspace(r["wall_s"] / len(r["curve_objective"]), r["wall_s"],
-                               len(r["curve_objective"])), r["curve_objective"], marker=".")
-        else:
-            a.scatter([r["evaluations"]], [r["best_objective"]], marker="s", label=r["method"])
+        label = f"{r['space']}: {r['method']}"
+        finite = np.isfinite(r["best_objective"])
+        if r["kind"] == "gradient":
+            y = np.array(r["curve_objective"])
+            x = np.array(r["curve_evaluations"])
+            t = np.linspace(r["wall_s"] / len(y), r["wall_s"], len(y))
+            ok = np.isfinite(y)
+            a.plot(x[ok], y[ok], marker=markers.get(r["space"], "."), ms=3, label=label)
+            b.plot(t[ok], y[ok], marker=markers.get(r["space"], "."), ms=3)
+        elif finite:
+            a.scatter([r["evaluations"]], [r["best_objective"]], marker="s", label=label)
             b.scatter([r["wall_s"]], [r["best_objective"]], marker="s")
     for ax in (a, b):
-        ax.axhline(target_J, color="k", ls="--", lw=1)
+        ax.axhline(target, color="k", ls="--", lw=1)
+        ax.axhline(0.8 * target, color="r", ls=":", lw=1)
+        ax.axhline(best_grid, color="g", ls="-.", lw=1)
         ax.set_xscale("log")
-        ax.set_ylabel("best objective among passing sets (Eq. 15 J + penalty)")
+        ax.set_ylabel("best passing objective (Eq. 15 J + penalty)")
         ax.grid(alpha=0.3)
     a.set_xlabel("rollout evaluations (a gradient iteration at its measured cost)")
-    b.set_xlabel("wall time (s)")
-    a.legend(fontsize=7)
-    fig.suptitle("Grid vs gradient search (dashed: best Table 2 set)")
+    b.set_xlabel("wall time after compilation (s)")
+    a.legend(fontsize=6, ncol=2)
+    fig.suptitle("Grid vs gradient search (dashed: best Table 2 set; dotted: 20 % below it; "
+                 "dash-dot: best grid)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
