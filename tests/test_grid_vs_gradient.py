@@ -1,0 +1,119 @@
+"""The grid-vs-gradient benchmark's own logic: its gain sets, its cost accounting and its
+resumable sections (numpy only; the rollouts it calls are tested elsewhere)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "grid_vs_gradient.py"
+_spec = importlib.util.spec_from_file_location("grid_vs_gradient", _PATH)
+gvg = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(gvg)
+
+PD = (2.5, 2.5, 3.16, 3.16)
+
+
+@pytest.mark.parametrize("factor", [1, 5, 25, 125])
+def test_family_grid_size_and_structure(factor):
+    rows = gvg.family_grid(35 * factor)
+    assert 0.6 * 35 * factor <= len(rows) <= 1.7 * 35 * factor
+    m, c, k = rows[:, 0], rows[:, 1], rows[:, 2]
+    lo, hi = gvg.BOX["m_T"]
+    assert np.all((m >= lo * (1 - 1e-12)) & (m <= hi * (1 + 1e-12)))
+    assert np.all((c / m >= 50 - 1e-9) & (c / m <= 100 + 1e-9))
+    assert np.all((k / m >= 0.05 - 1e-12) & (k / m <= 1.5 + 1e-12))
+    np.testing.assert_allclose(rows[:, 3:], 10 * rows[:, :3])
+    assert len(np.unique(rows, axis=0)) == len(rows)
+
+
+def test_pd_cross_grid_crosses_every_row_with_every_pd_pair():
+    imp = gvg.family_grid(35)[:3]
+    rows = gvg.pd_cross_grid(imp, n_kp=5, n_kd=4)
+    assert rows.shape == (3 * 5 * 4, 10)
+    np.testing.assert_array_equal(rows[:, 6], rows[:, 7])  # K_pT = K_pR
+    np.testing.assert_array_equal(rows[:, 8], rows[:, 9])  # K_dT = K_dR
+    assert len(np.unique(rows[:, 6])) == 5 and len(np.unique(rows[:, 8])) == 4
+    assert rows[:, 6].min() == pytest.approx(gvg.BOX["kp"][0])
+    assert rows[:, 8].max() == pytest.approx(gvg.BOX["kd"][1])
+    for r in imp:
+        assert np.sum(np.all(rows[:, :6] == r, axis=1)) == 20
+
+
+def test_random_sets_box_seed_and_fixed_pd():
+    a = gvg.random_sets(500, 3, None)
+    assert a.shape == (500, 10)
+    np.testing.assert_array_equal(a, gvg.random_sets(500, 3, None))
+    assert not np.array_equal(a, gvg.random_sets(500, 4, None))
+    assert np.all((a[:, 6:8] >= 1) & (a[:, 6:8] <= 200))
+    assert np.all((a[:, 8:] >= 1) & (a[:, 8:] <= 40))
+    assert not np.array_equal(a[:, 6], a[:, 7])  # drawn on their own
+    fixed = gvg.random_sets(50, 3, PD)
+    np.testing.assert_array_equal(fixed[:, 6:], np.broadcast_to(PD, (50, 4)))
+    np.testing.assert_allclose(fixed[:, 3:6], 10 * fixed[:, :3])
+
+
+@pytest.mark.parametrize("n, largest, expected", [
+    (1, 8192, 1), (35, 8192, 64), (180, 8192, 256), (875, 8192, 1024), (1024, 8192, 1024),
+    (4375, 8192, 5120), (35, 16, 16), (9000, 8192, 8192)])
+def test_bucket(n, largest, expected):
+    assert gvg.bucket(n, largest) == expected
+
+
+def test_best_passing_prefers_passing_and_ignores_nan():
+    loss = np.array([1.0, np.nan, 3.0, 2.0])
+    J = np.array([0.5, 0.1, 2.5, 1.5])
+    assert gvg.best_passing(loss, J, np.array([False, True, True, True])) == (2.0, 1.5, 3)
+    assert gvg.best_passing(loss, J, np.zeros(4, bool)) == (1.0, 0.5, 0)
+    obj, j, i = gvg.best_passing(np.full(2, np.nan), np.zeros(2), np.ones(2, bool))
+    assert obj == math.inf and i == -1 and math.isnan(j)
+
+
+def test_best_so_far_and_first_reaching():
+    loss = np.array([[5.0, 9.0], [4.0, np.nan], [6.0, 3.0], [2.0, 8.0]])
+    passed = np.array([[False, True], [True, True], [True, False], [True, True]])
+    curve = gvg.best_so_far(loss, passed)
+    np.testing.assert_array_equal(curve, [9.0, 4.0, 4.0, 2.0])
+    evals = np.array([10.0, 20.0, 30.0, 40.0])
+    assert gvg.first_reaching(curve, evals, 4.0) == 20.0
+    assert math.isnan(gvg.first_reaching(curve, evals, 1.0))
+    never = gvg.best_so_far(loss[:, :1], np.zeros((4, 1), bool))
+    assert np.all(np.isinf(never))
+
+
+def _start(name, curve, J=1.0):
+    return {"name": name, "curve_objective": curve, "best_objective": curve[-1],
+            "best_J": J, "passes": True, "tuned_gains": {"m_T": 1.0}}
+
+
+def test_gradient_runs_costs_each_start_and_the_random_batch():
+    section = {"space": "impedance+pd", "rollouts_per_iteration_per_start": 2.5,
+               "iterations": 3, "wall_s": 7.0, "starts": [
+                   _start("scenario default", [9.0, 8.0, 7.0]),
+                   _start(f"{gvg.RANDOM_START} 1", [12.0, 6.0, 6.0], J=0.6),
+                   _start(f"{gvg.RANDOM_START} 2", [10.0, 10.0, 5.5], J=0.55)]}
+    rows = gvg.gradient_runs(section)
+    assert [r["method"] for r in rows] == ["gradient: scenario default",
+                                           "gradient: 2 random starts"]
+    single, batch = rows
+    assert single["curve_evaluations"] == [2.5, 5.0, 7.5]
+    assert single["evaluations"] == 7.5 and single["best_objective"] == 7.0
+    assert batch["curve_evaluations"] == [5.0, 10.0, 15.0]
+    assert batch["curve_objective"] == [10.0, 6.0, 5.5]
+    assert batch["best_J"] == 0.55
+
+
+def test_sections_resume_without_recomputing(tmp_path):
+    store = gvg.Sections(tmp_path / "s")
+    assert store.run("a/b: c", lambda: {"x": 1}) == {"x": 1}
+
+    def must_not_run():
+        raise AssertionError("a finished section was computed again")
+
+    again = gvg.Sections(tmp_path / "s")
+    assert again.run("a/b: c", must_not_run) == {"x": 1}
+    assert not list((tmp_path / "s").glob("*.tmp"))
