@@ -347,7 +347,7 @@ def _args():
     ap.add_argument("--random-starts", type=int, default=8,
                     help="random starts tuned in the same batch as the named ones")
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
-    ap.add_argument("--lr", type=float, default=0.1,
+    ap.add_argument("--lr", type=float, default=0.2,
                     help="Adam's initial step in log-gain space (cosine schedule)")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--batch", type=int, default=None,
@@ -483,13 +483,26 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         gradient[space] = grad_sections.get(f"{space}/gradient")
         if gradient[space] is not None:
             runs += gradient_runs(gradient[space])
-    best_grid = min((r for r in runs if r["kind"] == "grid"), key=lambda r: r["best_objective"])
+    grids = [r for r in runs if r["kind"] == "grid"]
+    best_grid = min(grids, key=lambda r: r["best_objective"])
+    best_in_space = {sp: min((r for r in grids if r["space"] == sp),
+                             key=lambda r: r["best_objective"], default=None) for sp in spaces}
+    targets = []
     for r in runs:
         r["vs_table2_best"] = (r["best_objective"] - target) / target
-        if r["kind"] == "gradient":
-            r["evaluations_to_reach_best_grid"] = first_reaching(
-                np.array(r["curve_objective"]), np.array(r["curve_evaluations"]),
-                best_grid["best_objective"])
+        ref = best_in_space.get(r["space"])
+        if r["kind"] == "gradient" and ref is not None:
+            # The two targets, against the best grid of the same search space.
+            reach = first_reaching(np.array(r["curve_objective"]),
+                                   np.array(r["curve_evaluations"]), ref["best_objective"])
+            r["evaluations_to_reach_best_grid"] = reach
+            targets.append({
+                "space": r["space"], "method": r["method"], "best_grid": ref["method"],
+                "best_grid_objective": ref["best_objective"],
+                "best_grid_evaluations": ref["evaluations"],
+                "evaluations_to_reach_best_grid": reach,
+                "reaches_with_a_fifth": bool(reach <= ref["evaluations"] / 5),
+                "ends_20_percent_below_table2": bool(r["best_objective"] <= 0.8 * target)})
     robust = grad_sections.get("robust")
     result = {
         "benchmark": "grid vs gradient search", "device": dev.device_kind,
@@ -499,6 +512,7 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         "table2_best_objective": target,
         "best_grid": {k: best_grid[k] for k in ("space", "method", "evaluations",
                                                 "best_objective", "best_gains")},
+        "targets": targets,
         "forward_compile_s_by_batch": ev.compile_s, "forward_batch_s_by_batch": ev.batch_s,
         "gradient_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g else None)
                               for s, g in gradient.items()},
@@ -511,7 +525,7 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
     lines = [f"# Grid vs gradient search ({dev.device_kind}, {datetime.date.today()}, {dtype})",
              "", "| space | method | rollout evaluations | wall s | best objective (J + "
-             "penalty) | J | passes | vs best Table 2 | evaluations to reach the best grid |",
+             "penalty) | J | passes | vs best Table 2 | evaluations to reach the space's best grid |",
              "|---|---|---:|---:|---:|---:|---|---:|---:|"]
     for r in runs:
         reach = r.get("evaluations_to_reach_best_grid")
@@ -519,8 +533,15 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         lines.append(f"| {r['space']} | {r['method']} | {r['evaluations']:.0f} | "
                      f"{r['wall_s']:.1f} | {r['best_objective']:.4g} | {r['best_J']:.4g} | "
                      f"{r['passes']} | {100 * r['vs_table2_best']:+.1f} % | {reach} |")
-    lines += ["", f"Best grid: {best_grid['method']} ({best_grid['space']}), objective "
-              f"{best_grid['best_objective']:.4g} from {best_grid['evaluations']} rollouts."]
+    lines.append("")
+    for sp, ref in best_in_space.items():
+        if ref is not None:
+            lines.append(f"Best grid of the {sp} space: {ref['method']}, objective "
+                         f"{ref['best_objective']:.4g} from {ref['evaluations']} rollouts.")
+    for t in targets:
+        lines.append(f"Targets, {t['space']} {t['method']}: reaches that grid's best with at "
+                     f"most a fifth of its rollouts: {t['reaches_with_a_fifth']}; ends 20 % "
+                     f"below the best Table 2 set: {t['ends_20_percent_below_table2']}.")
     for s, g in gradient.items():
         if g:
             lines.append(
