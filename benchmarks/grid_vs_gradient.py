@@ -157,14 +157,17 @@ class Evaluator:
 
     The untuned gains come from each row's own `Gains`, so one evaluator scores sets of
     either search space (the base PD columns are honoured even when they are not tuned).
+    With `pad` (for a GPU, where a batch costs about the same up to thousands of rollouts)
+    rows run in `bucket` sizes, padded; without it (a CPU) in chunks of `largest_batch`
+    and an exact remainder, so that no padded rollout is timed.
     """
 
-    def __init__(self, tuner, scenario, ics, largest_batch: int):
+    def __init__(self, tuner, scenario, ics, largest_batch: int, pad: bool):
         import jax
 
         from diffcapture.control import make_gains, stack_gains
 
-        self.tuner, self.ics, self.largest = tuner, ics, largest_batch
+        self.tuner, self.ics, self.largest, self.pad = tuner, ics, largest_batch, pad
         self._make = lambda r: make_gains(scenario, dict(zip(IMPEDANCE, map(float, r[:6]))),
                                           dict(zip(BASE_PD, map(float, r[6:]))),
                                           dtype=tuner.dtype)
@@ -180,11 +183,14 @@ class Evaluator:
         compilation; the fastest wall time of each batch size is kept in batch_s."""
         import jax
 
-        size = size or bucket(len(rows), self.largest)
+        size = size or (bucket(len(rows), self.largest) if self.pad else
+                        min(len(rows), self.largest))
         out = {"loss": [], "J": [], "passed": []}
         run_s = 0.0
         for lo in range(0, len(rows), size):
             chunk = rows[lo:lo + size]
+            if not self.pad:  # the CPU's cost grows with the batch: run the rest exactly
+                size = len(chunk)
             pad = np.concatenate([chunk, np.repeat(chunk[-1:], size - len(chunk), 0)])
             gains = self._stack([self._make(r) for r in pad])
             params = self.tuner.space.encode(jax.device_get(gains))
@@ -243,7 +249,8 @@ def grid_section(ev: Evaluator, space: str, method: str, rows: np.ndarray) -> di
     wall = e["run_s"]
     loss, J, i = best_passing(e["loss"], e["J"], e["passed"])
     return {"space": space, "method": method, "kind": "grid", "evaluations": len(rows),
-            "wall_s": wall, "batch": bucket(len(rows), ev.largest),
+            "wall_s": wall, "batch": (bucket(len(rows), ev.largest) if ev.pad else
+                                      min(len(rows), ev.largest)),
             "best_objective": loss, "best_J": J, "passes": bool(e["passed"].any()),
             "n_passing": int(e["passed"].sum()),
             "best_gains": dict(zip(GAINS, map(float, rows[i]))) if i >= 0 else None,
@@ -407,7 +414,7 @@ def main() -> None:
     tuner6 = tuner_for("impedance")
     ics = jax.tree_util.tree_map(jnp.atleast_1d,
                                  TargetInitialState.from_scenario(scenario, tuner6.dtype))
-    ev = Evaluator(tuner6, scenario, ics, largest)
+    ev = Evaluator(tuner6, scenario, ics, largest, pad=dev.platform != "cpu")
 
     default_pd = tuple(getattr(scenario.base_pd, f) for f in BASE_PD)
     default_row = np.array([getattr(scenario.impedance, f) for f in IMPEDANCE] + list(default_pd))
