@@ -8,9 +8,9 @@ forces, and that nothing else pushes the system. The momentum is computed by C M
 (mj_subtreeVel of the world body) from the MJX trajectory.
 
 The base actuators must be silent for this: with Eq. 13 even zero base PD gains leave the
-bias bracket in the base's ctrl, and that is an external force. The library has no
-"thrusters off" switch, so a local step, built from rollout's own stages, zeroes the base
-entries of ctrl and otherwise does what rollout.physics_step does.
+bias bracket in the base's ctrl, and that is an external force. The scenario's
+`controller.base_thrusters = false` (a free-floating base) does that, and the run goes
+through rollout.physics_step, the step every rollout takes.
 
 Tolerance: MOMENTUM_DRIFT_PER_DT * dt of the initial momentum (the target's, 136 N s
 and 138 N m s). Semi-implicit Euler with a configuration-dependent mass matrix conserves
@@ -23,41 +23,39 @@ angular) was 5.6e-5, 2.0e-5 at dt = 2 ms; 2.8e-5, 1.0e-5 at 1 ms; 1.4e-5, 5.1e-6
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
-from diffcapture import rollout
-from diffcapture.control import control_inputs, controls, make_gains
+from diffcapture import build_model, rollout
+from diffcapture.control import make_gains
 
 IMPACT_DURATION = 1.0  # s; contact starts at about 0.04 s
 MOMENTUM_DRIFT_PER_DT = 0.05  # 1/s: 1e-4 at dt = 2 ms, about twice the measured drift
 MIN_TRANSFER = 0.1  # the impact must move at least this fraction of the target's momentum
 
 
-def _thrusters_off_run(bundle, gains, n_steps: int):
-    """The closed loop with the base actuators' ctrl forced to zero (arm torques only)."""
+def _closed_loop_run(bundle, gains, n_steps: int):
+    """n_steps of rollout.physics_step from the scenario's initial state, keeping every
+    step's qpos, qvel, plate force magnitudes and ctrl."""
     dtype = jnp.float64
     template = rollout.make_template(bundle, dtype)
-    base_actuators = jnp.asarray(bundle.layout.base_actuators)
+    n_arms = bundle.scenario.arms.n_arms
 
     @jax.jit
     def run(gains):
         ic = rollout.TargetInitialState.from_scenario(bundle.scenario, dtype)
-        state = rollout.initial_state(bundle, ic, dtype)
 
-        def step(carry, _):
-            qpos, qvel = carry
-            d = rollout._data_at(bundle, template, state.replace(qpos=qpos, qvel=qvel))
-            xfrc, plate_forces, _ = rollout._contact(bundle, d)
-            ctrl = controls(gains, control_inputs(bundle, d), bundle)
-            ctrl = ctrl.at[base_actuators].set(0.0)
-            d = rollout._finish_step(bundle, d, ctrl, xfrc)
-            return (d.qpos, d.qvel), (d.qpos, d.qvel, plate_forces, ctrl)
+        def step(state, _):
+            state, sig = rollout.physics_step(bundle, template, gains, state, True)
+            return state, (state.qpos, state.qvel, sig[:n_arms], state.ctrl)
 
-        _, out = jax.lax.scan(step, (state.qpos, state.qvel), None, length=n_steps)
+        _, out = jax.lax.scan(step, rollout.initial_state(bundle, ic, dtype), None,
+                              length=n_steps)
         return out
 
     return run(gains)
@@ -79,11 +77,19 @@ def _momentum(m: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray):
 
 
 @pytest.fixture(scope="module")
-def impact(scenario, bundle):
-    gains = make_gains(scenario, base_pd={k: 0.0 for k in ("kp_T", "kp_R", "kd_T", "kd_R")},
-                       dtype=jnp.float64)
+def free_floating(scenario):
+    """The default scenario with the base thrusters off."""
+    return dataclasses.replace(scenario, controller=dataclasses.replace(
+        scenario.controller, base_thrusters=False))
+
+
+@pytest.fixture(scope="module")
+def impact(free_floating):
+    scenario = free_floating
+    bundle = build_model(scenario)
+    gains = make_gains(scenario, dtype=jnp.float64)
     n = int(round(IMPACT_DURATION / scenario.simulation.dt))
-    qpos, qvel, plate_forces, ctrl = jax.device_get(_thrusters_off_run(bundle, gains, n))
+    qpos, qvel, plate_forces, ctrl = jax.device_get(_closed_loop_run(bundle, gains, n))
     q0 = np.zeros(bundle.mj_model.nq)
     ic = rollout.TargetInitialState.from_scenario(scenario)
     v0 = np.zeros(bundle.nv)
@@ -91,13 +97,37 @@ def impact(scenario, bundle):
     every = 10
     P, L = _momentum(bundle.mj_model, np.vstack([q0, qpos[every - 1::every]]),
                      np.vstack([v0, qvel[every - 1::every]]))
-    return dict(P=P, L=L, qvel=qvel, plate_forces=plate_forces, ctrl=ctrl)
+    return dict(P=P, L=L, qvel=qvel, plate_forces=plate_forces, ctrl=ctrl, bundle=bundle)
 
 
-def test_impact_happens_with_arms_only(impact, bundle):
+def test_base_thrusters_switch_silences_only_the_base(bundle, free_floating):
+    """controller.base_thrusters = false zeroes the base's ctrl and leaves the arms' law
+    as it is; with the thrusters on the base's ctrl is not zero in a moving state, so the
+    switch is what the conservation test rests on."""
+    off = build_model(free_floating)
+    gains = make_gains(free_floating, dtype=jnp.float64)
+    ic = rollout.TargetInitialState.from_scenario(free_floating, jnp.float64)
+    state = rollout.initial_state(bundle, ic, jnp.float64)
+    # Away from rest, so that the PD terms and Eq. 13's bias bracket are not zero.
+    rng = np.random.default_rng(0)
+    base_dofs = bundle.layout.base_dofs
+    state = state.replace(qpos=state.qpos.at[base_dofs].add(0.02),
+                          qvel=state.qvel + 0.05 * jnp.asarray(rng.standard_normal(bundle.nv)))
+    template = rollout.make_template(bundle, jnp.float64)
+    on_state, _ = rollout.physics_step(bundle, template, gains, state, True)
+    off_state, _ = rollout.physics_step(off, template, gains, state, True)
+    base, joints = bundle.layout.base_actuators, bundle.layout.joint_actuators.reshape(-1)
+    assert np.abs(np.asarray(on_state.ctrl)[base]).max() > 1e-3  # N, N m
+    assert np.all(np.asarray(off_state.ctrl)[base] == 0.0)
+    np.testing.assert_allclose(np.asarray(off_state.ctrl)[joints],
+                               np.asarray(on_state.ctrl)[joints], rtol=1e-12, atol=1e-12)
+
+
+def test_impact_happens_with_arms_only(impact):
     """The scenario is what the conservation test needs: contact, torques, no thrust."""
+    bundle = impact["bundle"]
     lay = bundle.layout
-    forces = np.linalg.norm(impact["plate_forces"], axis=-1)
+    forces = impact["plate_forces"]  # (steps, arms) magnitudes
     assert forces.max(axis=0).min() > 1.0  # both plates push on the target (N)
     assert np.all(impact["ctrl"][:, lay.base_actuators] == 0.0)
     assert np.abs(impact["ctrl"][:, lay.joint_actuators.reshape(-1)]).max() > 1.0  # N m

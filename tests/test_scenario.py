@@ -128,6 +128,8 @@ def test_toml_round_trip(tmp_path):
     # An override on top of a loaded file, as the CLI's --set does.
     s2 = scenario_from_dict(parse_override("simulation.dt=5e-4"), s)
     assert s2.simulation.dt == 5e-4 and s2.base.mass == 650.0
+    s3 = scenario_from_dict(parse_override("controller.base_thrusters=false"), s)
+    assert s3.controller.base_thrusters is False and s.controller.base_thrusters is True
 
 
 # (TOML text, words the message must contain: the field and the allowed range)
@@ -166,6 +168,8 @@ BAD_FILES = {
     "one arm's angles only": ("[arms]\njoint_angles_deg = [[60.0, -60.0, 0.0]]\n",
                               ["arms.joint_angles_deg", "one list per arm"]),
     "unknown contact law": ('[contact]\nlaw = "springy"\n', ["contact.law", "penalty"]),
+    "thrusters not a bool": ('[controller]\nbase_thrusters = "off"\n',
+                             ["controller.base_thrusters", "true or false"]),
     "not TOML": ("[base\nmass = 1\n", ["not valid TOML"]),
 }
 

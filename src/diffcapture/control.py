@@ -287,7 +287,13 @@ def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle)
 
 
 def controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
-    """ctrl for the configured variant (Controller.variant)."""
-    if bundle.scenario.controller.variant == "reaction_aware":
-        return reaction_aware_controls(gains, u, bundle)
-    return paper_controls(gains, u, bundle)
+    """ctrl for the configured variant (Controller.variant); the base's entries are zero
+    when the base thrusters are off (Controller.base_thrusters, a free-floating base)."""
+    ctl = bundle.scenario.controller
+    if ctl.variant == "reaction_aware":
+        ctrl = reaction_aware_controls(gains, u, bundle)
+    else:
+        ctrl = paper_controls(gains, u, bundle)
+    if not ctl.base_thrusters:
+        ctrl = ctrl.at[jnp.asarray(bundle.layout.base_actuators)].set(0.0)
+    return ctrl

@@ -245,11 +245,16 @@ class Controller:
       in the units of M_i J (kg m) leaves the regular solution unchanged to 1e-10 and caps
       the gain near singular configurations at 1 / (2 lambda).
     - `period_steps`: the controller runs every this many physics steps (zero-order hold).
+    - `base_thrusters`: True (the paper's free-flying base under PD control, Eqs. 7-9,
+      13). False makes the base free-floating: its three actuators stay silent, the arms
+      keep their Impedance law unchanged, and nothing outside base, arms, plates and
+      target acts, so the system's momentum is conserved (the momentum test's setting).
     """
 
     variant: str = "paper"
     pinv_damping: float = 1.0e-6
     period_steps: int = 1
+    base_thrusters: bool = True
 
 
 @dataclass(frozen=True)
@@ -424,6 +429,8 @@ def validate(s: Scenario) -> None:
     _non_negative("controller.pinv_damping", ctl.pinv_damping)
     _require(isinstance(ctl.period_steps, int) and ctl.period_steps >= 1,
              "controller.period_steps", "an integer >= 1", ctl.period_steps)
+    _require(isinstance(ctl.base_thrusters, bool), "controller.base_thrusters",
+             "true or false", ctl.base_thrusters)
     sim = s.simulation
     _positive("simulation.dt", sim.dt)
     _require(sim.dt <= 0.01, "simulation.dt", "<= 0.01 s (the plate spring's period is 21 ms)",
