@@ -6,7 +6,10 @@ For each batch size it reports the first call (compile + run) and the median of 
 following calls (run only), env-steps/s, the single-environment step latency (batch 1),
 and the device's peak memory so far. Optionally:
 
-  --gradient-batches   jax.grad of a scalar of `simulate` with respect to the gains
+  --gradient-batches   the gradient of a scalar of `simulate` with respect to the gains
+                       (all 16 gain values of one environment), by reverse mode
+                       (jax.grad through checkpointed chunks) and/or forward mode (one
+                       JVP per gain value, as `tune --gradient forward`): --gradient-modes
   --variants           where the time goes: `physics` (mjx.step alone, zero ctrl, no
                        contact), `contact` (physics + penalty contact, controller off,
                        no accumulators), each at the same batches as --variant-batches
@@ -54,6 +57,8 @@ def parse_args(argv=None):
     p.add_argument("--gradient-batches", default="",
                    help="batch sizes for the gradient measurement (empty: none)")
     p.add_argument("--gradient-steps", type=int, default=200)
+    p.add_argument("--gradient-modes", default="reverse",
+                   help="comma-separated: reverse, forward")
     p.add_argument("--gradient-chunk", type=int, default=100,
                    help="steps per jax.checkpoint-ed chunk in the gradient")
     p.add_argument("--variants", default="", help="comma-separated: physics, contact")
@@ -139,6 +144,7 @@ def main(argv=None):
     from diffcapture import contact as contact_law
     from diffcapture.rollout import initial_state, make_template, physics_step
     from diffcapture.scenario import Scenario, scenario_to_dict
+    from diffcapture.tune import forward_value_and_grad
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = Scenario()
@@ -191,7 +197,11 @@ def main(argv=None):
               f"diverged {row['diverged']}", flush=True)
 
     gradient = []
-    for batch in _ints(args.gradient_batches):
+    modes = [m for m in args.gradient_modes.split(",") if m]
+    for mode in modes:
+        if mode not in ("reverse", "forward"):
+            raise SystemExit(f"--gradient-modes: {mode!r} is not reverse or forward")
+    for mode, batch in [(m, b) for m in modes for b in _ints(args.gradient_batches)]:
         gains, ics = batch_inputs(batch)
         g_steps = args.gradient_steps
 
@@ -201,7 +211,12 @@ def main(argv=None):
             # A smooth scalar of the kind Eq. 15 builds: time integrals and violations.
             return acc.integral.sum() + acc.excess.sum()
 
-        grad_fn = jax.jit(jax.vmap(jax.value_and_grad(loss)))
+        if mode == "reverse":
+            one = jax.value_and_grad(loss)
+        else:
+            with_aux = forward_value_and_grad(lambda g, ic: (loss(g, ic), ()))
+            one = lambda g, ic: (lambda r: (r[0][0], r[1]))(with_aux(g, ic))  # noqa: E731
+        grad_fn = jax.jit(jax.vmap(one))
         out = {}
 
         def call():
@@ -210,16 +225,17 @@ def main(argv=None):
         first, run, runs = timed_calls(call, args.repeats)
         grads_finite = all(bool(np.isfinite(np.asarray(x)).all())
                            for x in jax.tree_util.tree_leaves(out["g"]))
-        row = {"batch": batch, "steps": g_steps, "chunk_steps": args.gradient_chunk,
+        row = {"mode": mode, "batch": batch, "steps": g_steps,
+               "chunk_steps": args.gradient_chunk,
                "first_call_s": first, "run_s": run, "runs_s": runs,
                "compile_s_estimate": first - run,
                "env_steps_per_s": batch * g_steps / run,
                "step_latency_ms": run / g_steps * 1e3, "finite": grads_finite,
                "peak_device_memory_bytes": peak_memory_bytes(jax)}
         gradient.append(row)
-        print(f"  gradient batch {batch:5d}: {row['env_steps_per_s']:12.0f} env-steps/s, "
-              f"{row['step_latency_ms']:.3f} ms a step, first call {first:.1f} s, "
-              f"finite {grads_finite}", flush=True)
+        print(f"  gradient {mode} batch {batch:5d}: {row['env_steps_per_s']:12.0f} "
+              f"env-steps/s, {row['step_latency_ms']:.3f} ms a step, first call "
+              f"{first:.1f} s, finite {grads_finite}", flush=True)
 
     variants = []
     template = make_template(bundle, dtype)
