@@ -27,8 +27,9 @@ Cost axes:
 - rollout evaluations. A grid point is one. A gradient iteration of one start counts as
   its measured cost in forward rollouts at the same batch shape: the wall time of one
   tuning iteration of the S-start batch over the wall time of one forward evaluation of
-  S gain sets (both compiled, both on this device). The JSON also holds the harsher
-  count against the grid's large forward batch, which a GPU runs far more efficiently.
+  S gain sets (both compiled, both on this device). The report also gives the harsher
+  count against the grids' cheapest cost of one rollout, in the large batches they ran
+  in, which a GPU runs far more efficiently than a few starts.
 - wall time after compilation (compile times are recorded apart). The starts of a space
   share one batch, so each is shown with the batch's wall time.
 
@@ -278,8 +279,6 @@ def gradient_section(tuner, ev: Evaluator, ics, scenario, space: str,
         ev(rows, size=S)
     per_iter = float(np.median(res.iteration_s))
     per_start = per_iter / ev.batch_s[S]
-    big = max(ev.batch_s)
-    per_start_vs_big = per_iter / S / (ev.batch_s[big] / big)
     passed = h["pass_fraction"] >= 1
     out = []
     for i, name in enumerate(names):
@@ -299,8 +298,7 @@ def gradient_section(tuner, ev: Evaluator, ics, scenario, space: str,
             "tuned": list(res.space.names), "starts": out, "iterations": K,
             "batch_starts": S, "compile_s": res.compile_s, "iteration_s": res.iteration_s,
             "wall_s": float(np.sum(res.iteration_s)), "forward_batch_s_same_shape": ev.batch_s[S],
-            "rollouts_per_iteration_per_start": per_start,
-            "grid_batch": big, "rollouts_per_iteration_per_start_vs_grid_batch": per_start_vs_big}
+            "rollouts_per_iteration_per_start": per_start}
 
 
 def full_gains(res, start: int, iteration: int) -> dict[str, float]:
@@ -324,9 +322,10 @@ def gradient_runs(section: dict) -> list[dict]:
 
     def row(method, n_starts, curve, best, passes):
         evals = per * n_starts * np.arange(1, K + 1)
+        final = float(curve[-1]) if np.isfinite(curve[-1]) else best["best_objective"]
         return {"space": section["space"], "method": method, "kind": "gradient",
                 "evaluations": float(evals[-1]), "wall_s": section["wall_s"],
-                "best_objective": float(curve[-1]), "best_J": best["best_J"],
+                "best_objective": final, "best_J": best["best_J"],
                 "passes": passes, "curve_objective": list(map(float, curve)),
                 "curve_evaluations": evals.tolist(), "tuned_gains": best["tuned_gains"]}
 
@@ -334,7 +333,7 @@ def gradient_runs(section: dict) -> list[dict]:
             for s in named]
     if rand:
         curves = np.array([s["curve_objective"] for s in rand])
-        best = rand[int(np.argmin(curves[:, -1]))]
+        best = min(rand, key=lambda s: (not s["passes"], s["best_objective"]))
         rows.append(row(f"gradient: {len(rand)} random starts", len(rand), curves.min(0),
                         best, any(s["passes"] for s in rand)))
     return rows
@@ -510,6 +509,13 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
                 "evaluations_to_reach_best_grid": reach,
                 "reaches_with_a_fifth": bool(reach <= ref["evaluations"] / 5),
                 "ends_20_percent_below_table2": bool(r["best_objective"] <= 0.8 * target)})
+    # The grids' cheapest measured cost of one rollout, for the harsher count of a
+    # gradient iteration: against the large forward batches the grids ran in.
+    grid_rollout_s = min(r["wall_s"] / r["evaluations"] for r in grids)
+    for g in gradient.values():
+        if g:
+            g["rollouts_per_iteration_per_start_vs_grid"] = (
+                float(np.median(g["iteration_s"])) / g["batch_starts"] / grid_rollout_s)
     robust = grad_sections.get("robust")
     result = {
         "benchmark": "grid vs gradient search", "device": dev.device_kind,
@@ -521,6 +527,7 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
                                                 "best_objective", "best_gains")},
         "targets": targets,
         "forward_compile_s_by_batch": ev.compile_s, "forward_batch_s_by_batch": ev.batch_s,
+        "grid_seconds_per_rollout": grid_rollout_s,
         "gradient_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g else None)
                               for s, g in gradient.items()},
         "runs": [{k: v for k, v in r.items() if k != "objective_all"} for r in runs],
@@ -555,8 +562,8 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
                 f"Gradient iteration ({s}, {len(g['tuned'])} gains, {g['gradient']} mode, "
                 f"{g['batch_starts']} starts in one batch): {np.median(g['iteration_s']):.2f} s, "
                 f"{g['rollouts_per_iteration_per_start']:.2f} rollouts a start at the same "
-                f"batch shape, {g['rollouts_per_iteration_per_start_vs_grid_batch']:.0f} "
-                f"against the forward batch of {g['grid_batch']}.")
+                f"batch shape, {g['rollouts_per_iteration_per_start_vs_grid']:.0f} at the "
+                f"grids' cheapest cost of a rollout ({1e3 * grid_rollout_s:.1f} ms).")
     if robust:
         lines += ["", "Table 3 layout, fraction of cells passing: " + ", ".join(
             f"{k} {v:.2f}" for k, v in robust["pass_fraction"].items())]

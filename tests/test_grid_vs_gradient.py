@@ -117,3 +117,13 @@ def test_sections_resume_without_recomputing(tmp_path):
     again = gvg.Sections(tmp_path / "s")
     assert again.run("a/b: c", must_not_run) == {"x": 1}
     assert not list((tmp_path / "s").glob("*.tmp"))
+
+
+def test_gradient_runs_report_a_start_that_never_passes_by_its_best_objective():
+    inf = math.inf
+    never = {**_start("worst Table 2 (set 7)", [inf, inf]), "best_objective": 260.0,
+             "passes": False}
+    section = {"space": "impedance", "rollouts_per_iteration_per_start": 1.0,
+               "iterations": 2, "wall_s": 1.0, "starts": [never]}
+    (row,) = gvg.gradient_runs(section)
+    assert row["best_objective"] == 260.0 and row["passes"] is False
