@@ -21,7 +21,8 @@ Objective everywhere: the tuner's (Eq. 15's J plus the Section 4.1 penalties of
 Gradient search in each space: Adam (`tune.Tuner`, forward or reverse mode) from the
 scenario's default gains, from the worst and the best Table 2 set (by the objective) and
 from --random-starts random sets of the space's box, all in one vmapped batch; each start
-is reported on its own and the random starts together as a multi-start batch.
+is reported on its own and the random starts together as a multi-start batch. A hybrid
+(--refine N) tunes from the best set of the random search of N, its N rollouts counted.
 
 Cost axes:
 - rollout evaluations. A grid point is one. A gradient iteration of one start counts as
@@ -315,13 +316,17 @@ RANDOM_START = "random start"
 
 def gradient_runs(section: dict) -> list[dict]:
     """Report rows of one gradient section: each named start alone, and the random
-    starts together as one multi-start batch (the best over them at each iteration)."""
+    starts together as one multi-start batch (the best over them at each iteration).
+    A section that refines a search's best set counts that search's evaluations first
+    (`offset_evaluations`)."""
     per, K = section["rollouts_per_iteration_per_start"], section["iterations"]
     named = [s for s in section["starts"] if not s["name"].startswith(RANDOM_START)]
     rand = [s for s in section["starts"] if s["name"].startswith(RANDOM_START)]
 
+    offset = section.get("offset_evaluations", 0)
+
     def row(method, n_starts, curve, best, passes):
-        evals = per * n_starts * np.arange(1, K + 1)
+        evals = offset + per * n_starts * np.arange(1, K + 1)
         final = float(curve[-1]) if np.isfinite(curve[-1]) else best["best_objective"]
         return {"space": section["space"], "method": method, "kind": "gradient",
                 "evaluations": float(evals[-1]), "wall_s": section["wall_s"],
@@ -352,6 +357,9 @@ def _args():
     ap.add_argument("--iterations", type=int, default=15)
     ap.add_argument("--random-starts", type=int, default=8,
                     help="random starts tuned in the same batch as the named ones")
+    ap.add_argument("--refine", type=int, default=35,
+                    help="also tune from the best set of the random search of this budget "
+                         "(one of --random; 0: no)")
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--lr", type=float, default=0.2,
                     help="Adam's initial step in log-gain space (cosine schedule)")
@@ -453,14 +461,43 @@ def main() -> None:
                               gradient_section(tuner_for(space), ev, ics, scenario, space,
                                                starts))
 
+    if "gradient" in wanted and args.refine:
+        # Random search, then gradient descent from its best set: the usual hybrid.
+        for space in spaces:
+            search = grid_sections.get(f"{space}/random search, {args.refine}")
+            if search is None or search["best_gains"] is None:
+                print(f"{space}: no random search of {args.refine} to refine", flush=True)
+                continue
+            start = np.array([search["best_gains"][g] for g in GAINS])
+
+            def refine(space=space, start=start, search=search):
+                sec = gradient_section(tuner_for(space), ev, ics, scenario, space,
+                                       {f"best of random search, {args.refine}": start})
+                sec["offset_evaluations"] = search["evaluations"]
+                sec["wall_s_before"] = search["wall_s"]
+                return sec
+
+            grad_sections.run(f"{space}/gradient from random {args.refine}", refine)
+
     if "robust" in wanted:
         def robust():
-            sets = [("grid best (Table 2)", dict(zip(GAINS, map(float, t2[order[0]]))))]
+            # Table 2's best set, then each space's best grid or random-search set and
+            # its best gradient-tuned set (from any start, the hybrid's included).
+            sets = [("Table 2 best", dict(zip(GAINS, map(float, t2[order[0]]))))]
+            saved = [json.loads(p.read_text()) for p in grid_sections.folder.glob("*.json")]
             for space in spaces:
-                g = grad_sections.get(f"{space}/gradient")
-                if g is not None:
-                    best = min(g["starts"], key=lambda s: s["best_objective"])
-                    sets.append((f"gradient best ({space})", best["tuned_gains"]))
+                found = [v for v in saved if v["space"] == space and v["best_gains"]
+                         and v["passes"]]
+                if found:
+                    best = min(found, key=lambda v: v["best_objective"])
+                    sets.append((f"best grid or random set ({space})", best["best_gains"]))
+                tuned = [st for name in (f"{space}/gradient",
+                                         f"{space}/gradient from random {args.refine}")
+                         if (g := grad_sections.get(name)) for st in g["starts"]
+                         if st["passes"]]
+                if tuned:
+                    best = min(tuned, key=lambda st: st["best_objective"])
+                    sets.append((f"best gradient-tuned set ({space})", best["tuned_gains"]))
             r = sweep.run_applicability(sets, scenario, sweep.table3_layout(),
                                         duration=args.duration)
             frac = r.cube(r.evaluation.passed).reshape(len(sets), -1).mean(1)
@@ -489,6 +526,11 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         gradient[space] = grad_sections.get(f"{space}/gradient")
         if gradient[space] is not None:
             runs += gradient_runs(gradient[space])
+        refined = grad_sections.get(f"{space}/gradient from random {args.refine}")
+        if args.refine and refined is not None:
+            runs += [{**r, "method": r["method"] + " (its evaluations included)",
+                      "wall_s": r["wall_s"] + refined["wall_s_before"]}
+                     for r in gradient_runs(refined)]
     grids = [r for r in runs if r["kind"] == "grid"]
     best_grid = min(grids, key=lambda r: r["best_objective"])
     best_in_space = {sp: min((r for r in grids if r["space"] == sp),
