@@ -127,3 +127,11 @@ def test_gradient_runs_report_a_start_that_never_passes_by_its_best_objective():
                "iterations": 2, "wall_s": 1.0, "starts": [never]}
     (row,) = gvg.gradient_runs(section)
     assert row["best_objective"] == 260.0 and row["passes"] is False
+
+
+def test_gradient_runs_count_the_search_a_refinement_started_from():
+    section = {"space": "impedance+pd", "rollouts_per_iteration_per_start": 4.0,
+               "iterations": 2, "wall_s": 3.0, "offset_evaluations": 35,
+               "starts": [_start("best of random search, 35", [4.6, 4.2])]}
+    (row,) = gvg.gradient_runs(section)
+    assert row["curve_evaluations"] == [39.0, 43.0] and row["evaluations"] == 43.0
