@@ -518,7 +518,7 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
     t2 = grid_sections.get("impedance/grid: Table 2")
     target = t2["best_objective"]
     runs = [t2]
-    gradient = {}
+    gradient, refined_sections = {}, {}
     for space in spaces:
         runs += sorted((v for v in sections if v["space"] == space
                         and v["method"] != "grid: Table 2"),
@@ -527,6 +527,7 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         if gradient[space] is not None:
             runs += gradient_runs(gradient[space])
         refined = grad_sections.get(f"{space}/gradient from random {args.refine}")
+        refined_sections[space] = refined
         if args.refine and refined is not None:
             runs += [{**r, "method": r["method"] + " (its evaluations included)",
                       "wall_s": r["wall_s"] + refined["wall_s_before"]}
@@ -572,6 +573,8 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         "grid_seconds_per_rollout": grid_rollout_s,
         "gradient_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g else None)
                               for s, g in gradient.items()},
+        "refine_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g else None)
+                            for s, g in refined_sections.items()},
         "runs": [{k: v for k, v in r.items() if k != "objective_all"} for r in runs],
         "robust": robust, "args": vars(args)}
     out = Path(args.out)
@@ -610,43 +613,55 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         lines += ["", "Table 3 layout, fraction of cells passing: " + ", ".join(
             f"{k} {v:.2f}" for k, v in robust["pass_fraction"].items())]
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
-    _plot(runs, target, best_grid["best_objective"], out / f"{stem}.png")
+    _plot(runs, target, best_in_space, out / f"{stem}.png")
     print("\n".join(lines))
 
 
-def _plot(runs, target, best_grid, path) -> None:
+def _plot(runs, target, best_in_space, path) -> None:
+    """One row per search space: best passing objective against rollout evaluations
+    (left) and against wall time (right); grids and searches as squares, gradient runs
+    as best-so-far curves."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 5))
-    markers = {"impedance": "o", "impedance+pd": "^"}
-    for r in runs:
-        label = f"{r['space']}: {r['method']}"
-        finite = np.isfinite(r["best_objective"])
-        if r["kind"] == "gradient":
-            y = np.array(r["curve_objective"])
-            x = np.array(r["curve_evaluations"])
-            t = np.linspace(r["wall_s"] / len(y), r["wall_s"], len(y))
-            ok = np.isfinite(y)
-            a.plot(x[ok], y[ok], marker=markers.get(r["space"], "."), ms=3, label=label)
-            b.plot(t[ok], y[ok], marker=markers.get(r["space"], "."), ms=3)
-        elif finite:
-            a.scatter([r["evaluations"]], [r["best_objective"]], marker="s", label=label)
-            b.scatter([r["wall_s"]], [r["best_objective"]], marker="s")
-    for ax in (a, b):
-        ax.axhline(target, color="k", ls="--", lw=1)
-        ax.axhline(0.8 * target, color="r", ls=":", lw=1)
-        ax.axhline(best_grid, color="g", ls="-.", lw=1)
-        ax.set_xscale("log")
-        ax.set_ylabel("best passing objective (Eq. 15 J + penalty)")
-        ax.grid(alpha=0.3)
-    a.set_xlabel("rollout evaluations (a gradient iteration at its measured cost)")
-    b.set_xlabel("wall time after compilation (s)")
-    a.legend(fontsize=6, ncol=2)
-    fig.suptitle("Grid vs gradient search (dashed: best Table 2 set; dotted: 20 % below it; "
-                 "dash-dot: best grid)")
+    spaces = [sp for sp in best_in_space if best_in_space[sp] is not None]
+    fig, axes = plt.subplots(len(spaces), 2, figsize=(13, 4.8 * len(spaces)), squeeze=False)
+    for row, sp in enumerate(spaces):
+        a, b = axes[row]
+        mine = [r for r in runs if r["space"] == sp or r["method"] == "grid: Table 2"]
+        colours = iter(plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3)
+        for r in mine:
+            c = next(colours)
+            if r["kind"] == "gradient":
+                y = np.array(r["curve_objective"])
+                x = np.array(r["curve_evaluations"])
+                t = np.linspace(r["wall_s"] / len(y), r["wall_s"], len(y))
+                ok = np.isfinite(y)
+                a.plot(x[ok], y[ok], marker=".", color=c, label=r["method"])
+                b.plot(t[ok], y[ok], marker=".", color=c)
+            elif np.isfinite(r["best_objective"]):
+                a.scatter([r["evaluations"]], [r["best_objective"]], marker="s", s=50,
+                          color=c, label=r["method"], zorder=3)
+                b.scatter([r["wall_s"]], [r["best_objective"]], marker="s", s=50, color=c,
+                          zorder=3)
+        for ax in (a, b):
+            ax.axhline(target, color="k", ls="--", lw=1)
+            ax.axhline(0.8 * target, color="r", ls=":", lw=1)
+            ax.axhline(best_in_space[sp]["best_objective"], color="g", ls="-.", lw=1)
+            ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            ax.set_ylabel("best passing objective (J + penalty)")
+            ax.grid(alpha=0.3, which="both")
+        a.set_title(f"{sp} space: against rollout evaluations", fontsize=10)
+        b.set_title(f"{sp} space: against wall time after compilation", fontsize=10)
+        a.set_xlabel("rollout evaluations (a gradient iteration at its measured cost)")
+        b.set_xlabel("wall time (s); the starts of one batch share its time")
+        a.legend(fontsize=7, loc="upper right")
+    fig.suptitle("Grid vs gradient search. Dashed: best Table 2 set; dotted: 20 % below "
+                 "it; dash-dot: the space's best grid or random search", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
