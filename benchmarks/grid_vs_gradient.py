@@ -19,9 +19,9 @@ Objective everywhere: the tuner's (Eq. 15's J plus the Section 4.1 penalties of
   and K_d in 1-40 s^-1, each of the four drawn on its own.
 
 Gradient search in each space: Adam (`tune.Tuner`, forward or reverse mode) from the
-scenario's default gains, from the worst and the best Table 2 set (by the objective) and
-from --random-starts random sets of the space's box, all in one vmapped batch; each start
-is reported on its own and the random starts together as a multi-start batch. A hybrid
+scenario's default gains and from the worst and the best Table 2 set (by the objective),
+in one vmapped batch, each start reported on its own; and from --random-starts random sets
+of the space's box in another batch, reported together as one multi-start search. A hybrid
 (--refine N) tunes from the best set of the random search of N, its N rollouts counted.
 
 Cost axes:
@@ -356,7 +356,7 @@ def _args():
     ap.add_argument("--random", default="35,175,875,4375", help="random-search budgets")
     ap.add_argument("--iterations", type=int, default=15)
     ap.add_argument("--random-starts", type=int, default=8,
-                    help="random starts tuned in the same batch as the named ones")
+                    help="random starts, tuned together in one batch (0: none)")
     ap.add_argument("--refine", type=int, default=35,
                     help="also tune from the best set of the random search of this budget "
                          "(one of --random; 0: no)")
@@ -407,7 +407,7 @@ def main() -> None:
     # the robust maps that use their results also on the tuning settings.
     grid_key = _key(card, dtype, args.duration, args.seed)
     grad_key = _key(card, dtype, args.duration, args.seed, args.iterations,
-                    args.random_starts, args.gradient, args.lr)
+                    args.gradient, args.lr)
     grid_sections = Sections(Path(args.work) / f"grids-{card}-{grid_key}")
     grad_sections = Sections(Path(args.work) / f"gradient-{card}-{grad_key}")
     print(f"sections under {grid_sections.folder} and {grad_sections.folder}", flush=True)
@@ -454,12 +454,16 @@ def main() -> None:
             starts = {"scenario default": default_row,
                       f"worst Table 2 (set {order[-1] + 1})": t2[order[-1]],
                       f"best Table 2 (set {order[0] + 1})": t2[order[0]]}
-            pd = default_pd if space == "impedance" else None
-            for j, r in enumerate(random_sets(args.random_starts, args.seed + 1, pd)):
-                starts[f"{RANDOM_START} {j + 1}"] = r
             grad_sections.run(f"{space}/gradient", lambda space=space, starts=starts:
                               gradient_section(tuner_for(space), ev, ics, scenario, space,
                                                starts))
+            if args.random_starts:
+                pd = default_pd if space == "impedance" else None
+                rand = {f"{RANDOM_START} {j + 1}": r for j, r in enumerate(
+                    random_sets(args.random_starts, args.seed + 1, pd))}
+                grad_sections.run(f"{space}/gradient, {args.random_starts} random starts",
+                                  lambda space=space, rand=rand: gradient_section(
+                                      tuner_for(space), ev, ics, scenario, space, rand))
 
     if "gradient" in wanted and args.refine:
         # Random search, then gradient descent from its best set: the usual hybrid.
@@ -518,7 +522,7 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
     t2 = grid_sections.get("impedance/grid: Table 2")
     target = t2["best_objective"]
     runs = [t2]
-    gradient, refined_sections = {}, {}
+    gradient, refined_sections, multistart_sections = {}, {}, {}
     for space in spaces:
         runs += sorted((v for v in sections if v["space"] == space
                         and v["method"] != "grid: Table 2"),
@@ -526,6 +530,10 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         gradient[space] = grad_sections.get(f"{space}/gradient")
         if gradient[space] is not None:
             runs += gradient_runs(gradient[space])
+        multi = grad_sections.get(f"{space}/gradient, {args.random_starts} random starts")
+        multistart_sections[space] = multi
+        if args.random_starts and multi is not None:
+            runs += gradient_runs(multi)
         refined = grad_sections.get(f"{space}/gradient from random {args.refine}")
         refined_sections[space] = refined
         if args.refine and refined is not None:
@@ -575,6 +583,8 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
                               for s, g in gradient.items()},
         "refine_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g else None)
                             for s, g in refined_sections.items()},
+        "multistart_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g
+                                    else None) for s, g in multistart_sections.items()},
         "runs": [{k: v for k, v in r.items() if k != "objective_all"} for r in runs],
         "robust": robust, "args": vars(args)}
     out = Path(args.out)
