@@ -215,7 +215,10 @@ def main(argv=None):
             one = jax.value_and_grad(loss)
         else:
             with_aux = forward_value_and_grad(lambda g, ic: (loss(g, ic), ()))
-            one = lambda g, ic: (lambda r: (r[0][0], r[1]))(with_aux(g, ic))  # noqa: E731
+
+            def one(g, ic):
+                (value, _), grad = with_aux(g, ic)
+                return value, grad
         grad_fn = jax.jit(jax.vmap(one))
         out = {}
 
