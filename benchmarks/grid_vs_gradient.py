@@ -486,7 +486,8 @@ def main() -> None:
     if "robust" in wanted:
         def robust():
             # Table 2's best set, then each space's best grid or random-search set and
-            # its best gradient-tuned set (from any start, the hybrid's included).
+            # its best gradient-tuned set (from any start, the multi-start batch's and the
+            # hybrid's included).
             sets = [("Table 2 best", dict(zip(GAINS, map(float, t2[order[0]]))))]
             saved = [json.loads(p.read_text()) for p in grid_sections.folder.glob("*.json")]
             for space in spaces:
@@ -496,6 +497,7 @@ def main() -> None:
                     best = min(found, key=lambda v: v["best_objective"])
                     sets.append((f"best grid or random set ({space})", best["best_gains"]))
                 tuned = [st for name in (f"{space}/gradient",
+                                         f"{space}/gradient, {args.random_starts} random starts",
                                          f"{space}/gradient from random {args.refine}")
                          if (g := grad_sections.get(name)) for st in g["starts"]
                          if st["passes"]]
