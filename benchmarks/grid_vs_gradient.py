@@ -551,7 +551,8 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         r["vs_table2_best"] = (r["best_objective"] - target) / target
         ref = best_in_space.get(r["space"])
         if r["kind"] == "gradient" and ref is not None:
-            # The issue's two targets, against the best grid of the same search space.
+            # The two targets, against the best grid of the same search space: reach it
+            # with at most a fifth of its rollouts, end 20 % below Table 2's best.
             reach = first_reaching(np.array(r["curve_objective"]),
                                    np.array(r["curve_evaluations"]), ref["best_objective"])
             r["evaluations_to_reach_best_grid"] = reach
