@@ -167,17 +167,19 @@ class Evaluator:
     def __init__(self, tuner, scenario, ics, largest_batch: int, pad: bool):
         import jax
 
-        from diffcapture.control import make_gains, stack_gains
-
         self.tuner, self.ics, self.largest, self.pad = tuner, ics, largest_batch, pad
-        self._make = lambda r: make_gains(scenario, dict(zip(IMPEDANCE, map(float, r[:6]))),
-                                          dict(zip(BASE_PD, map(float, r[6:]))),
-                                          dtype=tuner.dtype)
-        self._stack = stack_gains
+        self.n_arms = scenario.arms.n_arms
         self._f = jax.jit(jax.vmap(tuner.objective, in_axes=(0, 0, None)))
         self._compiled: dict[int, object] = {}
         self.compile_s: dict[int, float] = {}
         self.batch_s: dict[int, float] = {}
+
+    def gains(self, rows: np.ndarray):
+        """The Gains batch (numpy, the tuner's dtype) of rows of GAINS."""
+        from diffcapture.sweep import gains_batch
+
+        batch = gains_batch([dict(zip(GAINS, map(float, r))) for r in rows], self.n_arms)
+        return _as_dtype(batch, self.tuner.dtype)
 
     def __call__(self, rows: np.ndarray, size: int | None = None) -> dict[str, np.ndarray]:
         """Objective, J and pass flag of every row, in batches of `size` (default: the
@@ -194,8 +196,8 @@ class Evaluator:
             if not self.pad:  # the CPU's cost grows with the batch: run the rest exactly
                 size = len(chunk)
             pad = np.concatenate([chunk, np.repeat(chunk[-1:], size - len(chunk), 0)])
-            gains = self._stack([self._make(r) for r in pad])
-            params = self.tuner.space.encode(jax.device_get(gains))
+            gains = self.gains(pad)
+            params = self.tuner.space.encode(gains)
             if size not in self._compiled:
                 t0 = time.perf_counter()
                 self._compiled[size] = self._f.lower(params, gains, self.ics).compile()
@@ -212,6 +214,13 @@ class Evaluator:
         return {**{k: np.concatenate(v) for k, v in out.items()}, "run_s": run_s}
 
 
+def _as_dtype(tree, dtype):
+    """Every leaf of a numpy PyTree cast to dtype."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), tree)
+
+
 class Sections:
     """Finished sections, one JSON file each, written atomically under one folder."""
 
@@ -225,6 +234,10 @@ class Sections:
     def get(self, name: str):
         p = self._path(name)
         return json.loads(p.read_text()) if p.exists() else None
+
+    def values(self) -> list:
+        """Every saved section, in file-name order."""
+        return [json.loads(p.read_text()) for p in sorted(self.folder.glob("*.json"))]
 
     def put(self, name: str, value) -> None:
         tmp = self._path(name).with_suffix(".tmp")
@@ -259,16 +272,13 @@ def grid_section(ev: Evaluator, space: str, method: str, rows: np.ndarray) -> di
             "objective_all": e["loss"].tolist()}
 
 
-def gradient_section(tuner, ev: Evaluator, ics, scenario, space: str,
+def gradient_section(tuner, ev: Evaluator, ics, space: str,
                      starts: dict[str, np.ndarray]) -> dict:
     """One vmapped tuning batch of every start, with per-start best-so-far curves and
     the measured cost of an iteration in forward rollouts of the same batch shape."""
-    from diffcapture.control import make_gains, stack_gains
-
     names, rows = list(starts), np.stack(list(starts.values()))
-    gains = stack_gains([make_gains(scenario, dict(zip(IMPEDANCE, r[:6])),
-                                    dict(zip(BASE_PD, r[6:])), dtype=tuner.dtype)
-                         for r in rows])
+    gains = ev.gains(rows)
+
     def progress(k, m):
         print(f"  {space}: iteration {k}, best objective of the batch "
               f"{np.nanmin(np.asarray(m['loss'])):.5g}", flush=True)
@@ -455,7 +465,7 @@ def main() -> None:
                       f"worst Table 2 (set {order[-1] + 1})": t2[order[-1]],
                       f"best Table 2 (set {order[0] + 1})": t2[order[0]]}
             grad_sections.run(f"{space}/gradient", lambda space=space, starts=starts:
-                              gradient_section(tuner_for(space), ev, ics, scenario, space,
+                              gradient_section(tuner_for(space), ev, ics, space,
                                                starts))
             if args.random_starts:
                 pd = default_pd if space == "impedance" else None
@@ -463,7 +473,7 @@ def main() -> None:
                     random_sets(args.random_starts, args.seed + 1, pd))}
                 grad_sections.run(f"{space}/gradient, {args.random_starts} random starts",
                                   lambda space=space, rand=rand: gradient_section(
-                                      tuner_for(space), ev, ics, scenario, space, rand))
+                                      tuner_for(space), ev, ics, space, rand))
 
     if "gradient" in wanted and args.refine:
         # Random search, then gradient descent from its best set: the usual hybrid.
@@ -475,7 +485,7 @@ def main() -> None:
             start = np.array([search["best_gains"][g] for g in GAINS])
 
             def refine(space=space, start=start, search=search):
-                sec = gradient_section(tuner_for(space), ev, ics, scenario, space,
+                sec = gradient_section(tuner_for(space), ev, ics, space,
                                        {f"best of random search, {args.refine}": start})
                 sec["offset_evaluations"] = search["evaluations"]
                 sec["wall_s_before"] = search["wall_s"]
@@ -489,7 +499,7 @@ def main() -> None:
             # its best gradient-tuned set (from any start, the multi-start batch's and the
             # hybrid's included).
             sets = [("Table 2 best", dict(zip(GAINS, map(float, t2[order[0]]))))]
-            saved = [json.loads(p.read_text()) for p in grid_sections.folder.glob("*.json")]
+            saved = grid_sections.values()
             for space in spaces:
                 found = [v for v in saved if v["space"] == space and v["best_gains"]
                          and v["passes"]]
@@ -520,7 +530,7 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
     """JSON, Markdown and PNG from every finished section."""
     import jax
 
-    sections = [json.loads(p.read_text()) for p in sorted(grid_sections.folder.glob("*.json"))]
+    sections = grid_sections.values()
     t2 = grid_sections.get("impedance/grid: Table 2")
     target = t2["best_objective"]
     runs = [t2]
