@@ -20,9 +20,12 @@ Objective everywhere: the tuner's (Eq. 15's J plus the Section 4.1 penalties of
 
 Gradient search in each space: Adam (`tune.Tuner`, forward or reverse mode) from the
 scenario's default gains and from the worst and the best Table 2 set (by the objective),
-in one vmapped batch, each start reported on its own; and from --random-starts random sets
-of the space's box in another batch, reported together as one multi-start search. A hybrid
-(--refine N) tunes from the best set of the random search of N, its N rollouts counted.
+each start reported on its own; from --random-starts random sets of the space's box,
+reported together as one multi-start search; and a hybrid (--refine N) that tunes from the
+best set of the random search of N, its N rollouts counted. With --gradient-batch one (the
+default on a GPU) all of a space's starts run in one vmapped batch; with per-method (the
+default on a CPU, whose cost grows with the batch) each method's starts run in a batch
+of their own.
 
 Cost axes:
 - rollout evaluations. A grid point is one. A gradient iteration of one start counts as
@@ -31,8 +34,8 @@ Cost axes:
   S gain sets (both compiled, both on this device). The report also gives the harsher
   count against the grids' cheapest cost of one rollout, in the large batches they ran
   in, which a GPU runs far more efficiently than a few starts.
-- wall time after compilation (compile times are recorded apart). The starts of a space
-  share one batch, so each is shown with the batch's wall time.
+- wall time after compilation (compile times are recorded apart). The starts of one batch
+  share its wall time.
 
 Robust part: the fraction of the Table 3 layout passing for the grid's best set and for
 the best gradient-tuned set of each space (`sweep.run_applicability`).
@@ -312,6 +315,20 @@ def gradient_section(tuner, ev: Evaluator, ics, space: str,
             "rollouts_per_iteration_per_start": per_start}
 
 
+def split_gradient_section(section: dict, groups: dict[str, dict]) -> dict[str, dict]:
+    """The sections of one batch that tuned several methods' starts together, one per
+    method: `groups` maps a section name to its start names and any fields of its own
+    (a hybrid's `offset_evaluations`, say). Each keeps the shared batch's timings, so its
+    cost per start is the one measured at the batch's shape."""
+    by_name = {s["name"]: s for s in section["starts"]}
+    out = {}
+    for name, group in groups.items():
+        fields = {k: v for k, v in group.items() if k != "starts"}
+        out[name] = {**section, **fields, "starts": [by_name[n] for n in group["starts"]],
+                     "shared_batch": True}
+    return out
+
+
 def full_gains(res, start: int, iteration: int) -> dict[str, float]:
     """All ten gains of one start at one iteration (arm 1's impedance: the spaces here
     share one set between the arms)."""
@@ -370,6 +387,12 @@ def _args():
     ap.add_argument("--refine", type=int, default=35,
                     help="also tune from the best set of the random search of this budget "
                          "(one of --random; 0: no)")
+    ap.add_argument("--gradient-batch", choices=("auto", "one", "per-method"),
+                    default="auto",
+                    help="tune every start of a space in one batch, or the named starts, "
+                         "the random starts and the hybrid in a batch each (auto: one on "
+                         "a GPU, where a batch of a dozen costs what one start does; "
+                         "per-method on a CPU)")
     ap.add_argument("--gradient", choices=("forward", "reverse"), default="forward")
     ap.add_argument("--lr", type=float, default=0.2,
                     help="Adam's initial step in log-gain space (cosine schedule)")
@@ -416,8 +439,10 @@ def main() -> None:
     # Grids depend on the device, precision, horizon and seed; the gradient sections and
     # the robust maps that use their results also on the tuning settings.
     grid_key = _key(card, dtype, args.duration, args.seed)
+    one_batch = (args.gradient_batch == "one" or
+                 (args.gradient_batch == "auto" and dev.platform != "cpu"))
     grad_key = _key(card, dtype, args.duration, args.seed, args.iterations,
-                    args.gradient, args.lr)
+                    args.gradient, args.lr, *(("one batch",) if one_batch else ()))
     grid_sections = Sections(Path(args.work) / f"grids-{card}-{grid_key}")
     grad_sections = Sections(Path(args.work) / f"gradient-{card}-{grad_key}")
     print(f"sections under {grid_sections.folder} and {grad_sections.folder}", flush=True)
@@ -461,37 +486,41 @@ def main() -> None:
     order = np.argsort(np.where(np.isfinite(objective), objective, np.inf))
     if "gradient" in wanted:
         for space in spaces:
-            starts = {"scenario default": default_row,
-                      f"worst Table 2 (set {order[-1] + 1})": t2[order[-1]],
-                      f"best Table 2 (set {order[0] + 1})": t2[order[0]]}
-            grad_sections.run(f"{space}/gradient", lambda space=space, starts=starts:
-                              gradient_section(tuner_for(space), ev, ics, space,
-                                               starts))
+            # Each method's starts, under the name of the section that reports them.
+            plans = {f"{space}/gradient": ({
+                "scenario default": default_row,
+                f"worst Table 2 (set {order[-1] + 1})": t2[order[-1]],
+                f"best Table 2 (set {order[0] + 1})": t2[order[0]]}, {})}
             if args.random_starts:
                 pd = default_pd if space == "impedance" else None
-                rand = {f"{RANDOM_START} {j + 1}": r for j, r in enumerate(
-                    random_sets(args.random_starts, args.seed + 1, pd))}
-                grad_sections.run(f"{space}/gradient, {args.random_starts} random starts",
-                                  lambda space=space, rand=rand: gradient_section(
-                                      tuner_for(space), ev, ics, space, rand))
-
-    if "gradient" in wanted and args.refine:
-        # Random search, then gradient descent from its best set: the usual hybrid.
-        for space in spaces:
-            search = grid_sections.get(f"{space}/random search, {args.refine}")
-            if search is None or search["best_gains"] is None:
-                print(f"{space}: no random search of {args.refine} to refine", flush=True)
-                continue
-            start = np.array([search["best_gains"][g] for g in GAINS])
-
-            def refine(space=space, start=start, search=search):
-                sec = gradient_section(tuner_for(space), ev, ics, space,
-                                       {f"best of random search, {args.refine}": start})
-                sec["offset_evaluations"] = search["evaluations"]
-                sec["wall_s_before"] = search["wall_s"]
-                return sec
-
-            grad_sections.run(f"{space}/gradient from random {args.refine}", refine)
+                plans[f"{space}/gradient, {args.random_starts} random starts"] = ({
+                    f"{RANDOM_START} {j + 1}": r for j, r in enumerate(
+                        random_sets(args.random_starts, args.seed + 1, pd))}, {})
+            if args.refine:
+                # Random search, then gradient descent from its best set: the usual hybrid.
+                search = grid_sections.get(f"{space}/random search, {args.refine}")
+                if search is None or search["best_gains"] is None:
+                    print(f"{space}: no random search of {args.refine} to refine", flush=True)
+                else:
+                    plans[f"{space}/gradient from random {args.refine}"] = (
+                        {f"best of random search, {args.refine}":
+                         np.array([search["best_gains"][g] for g in GAINS])},
+                        {"offset_evaluations": search["evaluations"],
+                         "wall_s_before": search["wall_s"]})
+            todo = {name: plan for name, plan in plans.items()
+                    if grad_sections.get(name) is None}
+            if one_batch and todo:
+                starts = {n: r for st, _ in todo.values() for n, r in st.items()}
+                section = gradient_section(tuner_for(space), ev, ics, space, starts)
+                parts = split_gradient_section(section, {
+                    name: {"starts": list(st), **fields} for name, (st, fields) in todo.items()})
+                for name, part in parts.items():
+                    grad_sections.put(name, part)
+                print(json.dumps({k: v for k, v in section.items()
+                                  if k not in ("starts", "iteration_s")}), flush=True)
+            for name, (st, fields) in plans.items():
+                grad_sections.run(name, lambda space=space, st=st, fields=fields: {
+                    **gradient_section(tuner_for(space), ev, ics, space, st), **fields})
 
     if "robust" in wanted:
         def robust():

@@ -228,7 +228,9 @@ def main(argv=None):
         first, run, runs = timed_calls(call, args.repeats)
         grads_finite = all(bool(np.isfinite(np.asarray(x)).all())
                            for x in jax.tree_util.tree_leaves(out["g"]))
-        row = {"mode": mode, "batch": batch, "steps": g_steps,
+        # Forward mode costs one JVP per differentiated value, so the row says how many.
+        n_params = sum(int(np.size(x)) // batch for x in jax.tree_util.tree_leaves(gains))
+        row = {"mode": mode, "batch": batch, "steps": g_steps, "parameters": n_params,
                "chunk_steps": args.gradient_chunk,
                "first_call_s": first, "run_s": run, "runs_s": runs,
                "compile_s_estimate": first - run,

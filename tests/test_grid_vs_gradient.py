@@ -135,3 +135,30 @@ def test_gradient_runs_count_the_search_a_refinement_started_from():
                "starts": [_start("best of random search, 35", [4.6, 4.2])]}
     (row,) = gvg.gradient_runs(section)
     assert row["curve_evaluations"] == [39.0, 43.0] and row["evaluations"] == 43.0
+
+
+def test_one_batch_splits_into_each_methods_section_at_the_batch_cost():
+    shared = {"space": "impedance", "rollouts_per_iteration_per_start": 2.0,
+              "iterations": 2, "wall_s": 5.0, "batch_starts": 4, "starts": [
+                  _start("scenario default", [9.0, 8.0]),
+                  _start(f"{gvg.RANDOM_START} 1", [12.0, 6.0]),
+                  _start(f"{gvg.RANDOM_START} 2", [10.0, 7.0]),
+                  _start("best of random search, 35", [4.6, 4.2])]}
+    parts = gvg.split_gradient_section(shared, {
+        "impedance/gradient": {"starts": ["scenario default"]},
+        "impedance/gradient, 2 random starts": {
+            "starts": [f"{gvg.RANDOM_START} 1", f"{gvg.RANDOM_START} 2"]},
+        "impedance/gradient from random 35": {
+            "starts": ["best of random search, 35"], "offset_evaluations": 35}})
+    named, multi, hybrid = (gvg.gradient_runs(parts[k])
+                            for k in ("impedance/gradient",
+                                      "impedance/gradient, 2 random starts",
+                                      "impedance/gradient from random 35"))
+    assert [r["method"] for r in named] == ["gradient: scenario default"]
+    assert named[0]["curve_evaluations"] == [2.0, 4.0]
+    assert multi[0]["curve_evaluations"] == [4.0, 8.0]
+    assert multi[0]["curve_objective"] == [10.0, 6.0]
+    assert hybrid[0]["curve_evaluations"] == [37.0, 39.0]
+    assert all(p["batch_starts"] == 4 and p["wall_s"] == 5.0 and p["shared_batch"]
+               for p in parts.values())
+    assert "offset_evaluations" not in parts["impedance/gradient"]
