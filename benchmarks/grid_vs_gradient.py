@@ -341,6 +341,14 @@ def full_gains(res, start: int, iteration: int) -> dict[str, float]:
 RANDOM_START = "random start"
 
 
+def gradient_section_names(space: str, random_starts: int, refine: int) -> dict[str, str]:
+    """The saved section of each gradient method of a space: the named starts, the
+    random starts' multi-start batch and the hybrid that refines a random search."""
+    return {"named": f"{space}/gradient",
+            "multistart": f"{space}/gradient, {random_starts} random starts",
+            "refine": f"{space}/gradient from random {refine}"}
+
+
 def gradient_runs(section: dict) -> list[dict]:
     """Report rows of one gradient section: each named start alone, and the random
     starts together as one multi-start batch (the best over them at each iteration).
@@ -487,13 +495,14 @@ def main() -> None:
     if "gradient" in wanted:
         for space in spaces:
             # Each method's starts, under the name of the section that reports them.
-            plans = {f"{space}/gradient": ({
+            names = gradient_section_names(space, args.random_starts, args.refine)
+            plans = {names["named"]: ({
                 "scenario default": default_row,
                 f"worst Table 2 (set {order[-1] + 1})": t2[order[-1]],
                 f"best Table 2 (set {order[0] + 1})": t2[order[0]]}, {})}
             if args.random_starts:
                 pd = default_pd if space == "impedance" else None
-                plans[f"{space}/gradient, {args.random_starts} random starts"] = ({
+                plans[names["multistart"]] = ({
                     f"{RANDOM_START} {j + 1}": r for j, r in enumerate(
                         random_sets(args.random_starts, args.seed + 1, pd))}, {})
             if args.refine:
@@ -502,7 +511,7 @@ def main() -> None:
                 if search is None or search["best_gains"] is None:
                     print(f"{space}: no random search of {args.refine} to refine", flush=True)
                 else:
-                    plans[f"{space}/gradient from random {args.refine}"] = (
+                    plans[names["refine"]] = (
                         {f"best of random search, {args.refine}":
                          np.array([search["best_gains"][g] for g in GAINS])},
                         {"offset_evaluations": search["evaluations"],
@@ -535,11 +544,9 @@ def main() -> None:
                 if found:
                     best = min(found, key=lambda v: v["best_objective"])
                     sets.append((f"best grid or random set ({space})", best["best_gains"]))
-                tuned = [st for name in (f"{space}/gradient",
-                                         f"{space}/gradient, {args.random_starts} random starts",
-                                         f"{space}/gradient from random {args.refine}")
-                         if (g := grad_sections.get(name)) for st in g["starts"]
-                         if st["passes"]]
+                names = gradient_section_names(space, args.random_starts, args.refine)
+                tuned = [st for name in names.values() if (g := grad_sections.get(name))
+                         for st in g["starts"] if st["passes"]]
                 if tuned:
                     best = min(tuned, key=lambda st: st["best_objective"])
                     sets.append((f"best gradient-tuned set ({space})", best["tuned_gains"]))
@@ -568,14 +575,15 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         runs += sorted((v for v in sections if v["space"] == space
                         and v["method"] != "grid: Table 2"),
                        key=lambda v: (not v["method"].startswith("grid"), v["evaluations"]))
-        gradient[space] = grad_sections.get(f"{space}/gradient")
+        names = gradient_section_names(space, args.random_starts, args.refine)
+        gradient[space] = grad_sections.get(names["named"])
         if gradient[space] is not None:
             runs += gradient_runs(gradient[space])
-        multi = grad_sections.get(f"{space}/gradient, {args.random_starts} random starts")
+        multi = grad_sections.get(names["multistart"])
         multistart_sections[space] = multi
         if args.random_starts and multi is not None:
             runs += gradient_runs(multi)
-        refined = grad_sections.get(f"{space}/gradient from random {args.refine}")
+        refined = grad_sections.get(names["refine"])
         refined_sections[space] = refined
         if args.refine and refined is not None:
             runs += [{**r, "method": r["method"] + " (its evaluations included)",
@@ -621,12 +629,11 @@ def report(args, grid_sections: Sections, grad_sections: Sections, spaces, dev, 
         "targets": targets,
         "forward_compile_s_by_batch": ev.compile_s, "forward_batch_s_by_batch": ev.batch_s,
         "grid_seconds_per_rollout": grid_rollout_s,
-        "gradient_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g else None)
-                              for s, g in gradient.items()},
-        "refine_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g else None)
-                            for s, g in refined_sections.items()},
-        "multistart_sections": {s: ({k: v for k, v in g.items() if k != "starts"} if g
-                                    else None) for s, g in multistart_sections.items()},
+        **{key: {sp: ({k: v for k, v in g.items() if k != "starts"} if g else None)
+                 for sp, g in by_space.items()}
+           for key, by_space in (("gradient_sections", gradient),
+                                 ("refine_sections", refined_sections),
+                                 ("multistart_sections", multistart_sections))},
         "runs": [{k: v for k, v in r.items() if k != "objective_all"} for r in runs],
         "robust": robust, "args": vars(args)}
     out = Path(args.out)
