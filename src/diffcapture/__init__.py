@@ -1,52 +1,63 @@
 """diffcapture: a batched, differentiable MJX simulator of a two-arm space manipulator
 making first contact with a tumbling target, and a gain-tuning workbench on top of it.
 
-The public API, one name a line.
+The public API, by name; each name is imported from its module on first use, so that
+`import diffcapture` (and the command line's `--help`) does not import JAX.
 """
 
-import contextlib as _contextlib
-import io as _io
+from __future__ import annotations
 
-# mujoco.mjx prints a line on import when its optional Warp backend is absent; the JAX
-# backend used here does not need it.
-with _contextlib.redirect_stdout(_io.StringIO()):
-    from mujoco import mjx as _mjx  # noqa: F401
+import importlib
 
-from diffcapture.scenario import Scenario
-from diffcapture.scenario import ScenarioError
-from diffcapture.scenario import load_scenario
-from diffcapture.scenario import scenario_from_dict
-from diffcapture.mjcf import ModelBundle
-from diffcapture.mjcf import build_model
-from diffcapture.mjcf import export_mjcf
-from diffcapture.control import Gains
-from diffcapture.control import ImpedanceGains
-from diffcapture.control import BasePDGains
-from diffcapture.control import make_gains
-from diffcapture.control import stack_gains
-from diffcapture.rollout import SIGNALS
-from diffcapture.rollout import Rollout
-from diffcapture.rollout import RolloutResult
-from diffcapture.rollout import TargetInitialState
-from diffcapture.rollout import simulate
-from diffcapture.requirements import REQUIREMENTS
-from diffcapture.requirements import requirement_margins
-from diffcapture.cost import COST_TERMS
-from diffcapture.cost import cost_eq15
-from diffcapture.evaluation import Evaluation
-from diffcapture.evaluation import evaluate
-from diffcapture.sweep import GainGrid
-from diffcapture.sweep import GridError
-from diffcapture.sweep import table2_grid
-from diffcapture.sweep import load_grid
-from diffcapture.sweep import run_grid
-from diffcapture.sweep import run_applicability
-from diffcapture.sweep import run_batch
-from diffcapture.sweep import table3_layout
-from diffcapture.sweep import fine_layout
-from diffcapture.tune import TuneOptions
-from diffcapture.tune import TuneResult
-from diffcapture.tune import Tuner
-from diffcapture.tune import tune_gains
-from diffcapture.tune import load_gains_toml
-from diffcapture.gains_file import load_gains
+# name -> the module that defines it.
+_PUBLIC = {
+    "ScenarioError": "errors", "GridError": "errors",
+    "Scenario": "scenario",
+    "load_scenario": "scenario_io", "scenario_from_dict": "scenario_io",
+    "scenario_to_dict": "scenario_io", "scenario_to_toml": "scenario_io",
+    "parse_override": "scenario_io",
+    "ModelBundle": "mjcf", "build_model": "mjcf", "export_mjcf": "mjcf",
+    "Gains": "control", "ImpedanceGains": "control", "BasePDGains": "control",
+    "make_gains": "control", "stack_gains": "control",
+    "IMPEDANCE_FIELDS": "control", "BASE_PD_FIELDS": "control",
+    "SIGNALS": "signals", "SIGNAL_INDEX": "signals", "Accumulators": "signals",
+    "TargetInitialState": "conditions", "target_states": "conditions",
+    "ApplicabilityLayout": "conditions", "table3_layout": "conditions",
+    "fine_layout": "conditions", "ic_grid": "conditions", "ic_samples": "conditions",
+    "Rollout": "rollout", "RolloutResult": "rollout", "simulate": "rollout",
+    "physics_step": "rollout",
+    "REQUIREMENTS": "requirements", "requirement_margins": "requirements",
+    "COST_TERMS": "cost", "cost_eq15": "cost",
+    "Evaluation": "evaluation", "evaluate": "evaluation",
+    "GAIN_COLUMNS": "gains_io", "load_gains": "gains_io", "load_gains_row": "gains_io",
+    "read_gain_tables": "gains_io", "gains_toml_text": "gains_io",
+    "tables_from_gains": "gains_io", "tables_from_row": "gains_io",
+    "scenario_gains": "gains_io", "gains_batch": "gains_io",
+    "scenario_with_gains": "gains_io",
+    "GainGrid": "grids", "table2_grid": "grids", "table2_gains": "grids",
+    "load_grid": "grids", "grid_from_toml_data": "grids",
+    "run_batch": "batch", "BatchRun": "batch", "ChunkLayout": "batch",
+    "ProgressBar": "batch", "estimate_seconds": "batch", "default_max_batch": "batch",
+    "GridResult": "sweep", "ApplicabilityResult": "sweep", "run_grid": "sweep",
+    "run_applicability": "sweep", "min_margin": "sweep",
+    "TuneOptions": "tune_options", "GainSpace": "objective",
+    "make_objective": "objective", "forward_value_and_grad": "objective",
+    "Tuner": "tune", "TuneResult": "tune", "tune_gains": "tune",
+    "parse_start": "tune", "perturbed_starts": "tune",
+    "run_nominal": "nominal",
+}
+
+__all__ = sorted(_PUBLIC)
+
+
+def __getattr__(name: str):
+    module = _PUBLIC.get(name)
+    if module is None:
+        raise AttributeError(f"module 'diffcapture' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"diffcapture.{module}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

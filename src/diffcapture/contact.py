@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+from diffcapture.mjx_compat import constraint_rows, mjx
 
 from diffcapture.jacobians import point_jacobian
 from diffcapture.mjcf import ModelBundle
@@ -172,9 +172,8 @@ def mjx_contact_plate_forces(bundle: ModelBundle, d: mjx.Data) -> jax.Array:
     opposite.
     """
     lay = bundle.layout
-    impl = d._impl
-    contact = impl.contact
-    n_rows = impl.efc_J.shape[0]
+    efc_J, efc_force, contact = constraint_rows(d)
+    n_rows = efc_J.shape[0]
     rows = jnp.arange(n_rows)
     out = []
     for k in range(bundle.scenario.arms.n_arms):
@@ -186,6 +185,6 @@ def mjx_contact_plate_forces(bundle: ModelBundle, d: mjx.Data) -> jax.Array:
         start = contact.efc_address
         in_rows = (rows[None, :] >= start[:, None]) & (rows[None, :] < (start + width)[:, None])
         row_mask = jnp.any(in_rows & mine[:, None] & (start[:, None] >= 0), axis=0)
-        qfrc = (impl.efc_J * (impl.efc_force * row_mask)[:, None]).sum(0)
+        qfrc = (efc_J * (efc_force * row_mask)[:, None]).sum(0)
         out.append(-qfrc[lay.target_dofs[:2]])
     return jnp.stack(out)

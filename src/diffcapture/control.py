@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+from diffcapture.mjx_compat import mjx
 
 from diffcapture.jacobians import point_jacobian, point_jacobian_dot
 from diffcapture.mjcf import ModelBundle

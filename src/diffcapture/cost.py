@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from diffcapture.rollout import SIGNAL_INDEX, Accumulators
+from diffcapture.signals import SIGNAL_INDEX, Accumulators
 from diffcapture.scenario import Scenario
 
 COST_TERMS = ("e_T", "e_R", "u_T", "u_R", "u_J", "e_Tt", "e_Rt")

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+from diffcapture.mjx_compat import mjx
 
 
 @functools.lru_cache(maxsize=None)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from mujoco import mjx
+from diffcapture.mjx_compat import mjx
 
 from diffcapture.scenario import Scenario
 

@@ -30,7 +30,7 @@ import math
 
 import jax.numpy as jnp
 
-from diffcapture.rollout import SIGNAL_INDEX, Accumulators
+from diffcapture.signals import SIGNAL_INDEX, Accumulators
 from diffcapture.scenario import Scenario
 
 REQUIREMENTS = ("contact_force", "distance", "base_motion", "target_motion", "hold")

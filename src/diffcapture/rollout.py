@@ -21,62 +21,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
-from mujoco import mjx
-from mujoco.mjx._src import smooth as mjx_smooth
 
 from diffcapture import contact as contact_law
+from diffcapture.conditions import TargetInitialState
 from diffcapture.control import Gains, control_inputs, controls
 from diffcapture.jacobians import wrench_to_qfrc
 from diffcapture.mjcf import ModelBundle
+from diffcapture.mjx_compat import has_constraint_rows, mjx, solve_m
 from diffcapture.pytree import pytree_dataclass
 from diffcapture.scenario import Scenario
-
-# Names of the per-step signals, in the order of the signal vector.
-SIGNALS = (
-    "contact_force_arm1",  # |F_c| on plate 1 (N)
-    "contact_force_arm2",  # |F_c| on plate 2 (N)
-    "gap_arm1",  # plate 1 - target signed distance (m), < 0 in contact
-    "gap_arm2",
-    "base_displacement",  # |(e_Tx, e_Ty)| of the base centre of mass (m)
-    "base_attitude",  # |e_Rz| (rad)
-    "target_speed",  # |v_t| (m/s)
-    "target_rate",  # |omega_t| (rad/s)
-    "u_T_x",  # |base force along body x| (N)
-    "u_T_y",  # |base force along body y| (N)
-    "u_R",  # |base torque| (N m)
-    "u_J",  # sum over all arm joints of |joint torque| (N m)
-)
-SIGNAL_INDEX = {name: i for i, name in enumerate(SIGNALS)}
+from diffcapture.signals import (ACCUMULATOR_FIELDS, SIGNAL_INDEX, Accumulators, accumulate,
+                                 initial_accumulators, signal_thresholds)
 
 # Beyond these, an environment has left physics (a 60 s capture moves metres, not km).
 DIVERGENCE_SPEED = 1.0e3  # m/s or rad/s on any coordinate
 DIVERGENCE_POSITION = 1.0e3  # m or rad on any coordinate
-
-
-@pytree_dataclass
-class TargetInitialState:
-    """The target's initial velocity, SI: vx, vy (m/s), rate (rad/s); any batch shape."""
-
-    vx: jax.Array
-    vy: jax.Array
-    rate: jax.Array
-
-    @staticmethod
-    def from_scenario(s: Scenario, dtype=None) -> "TargetInitialState":
-        dtype = dtype or jnp.result_type(float)
-        tm = s.target_motion
-        return TargetInitialState(vx=jnp.asarray(tm.vx_cm_s / 100, dtype),
-                                  vy=jnp.asarray(tm.vy_cm_s / 100, dtype),
-                                  rate=jnp.asarray(math.radians(tm.rate_deg_s), dtype))
-
-    @staticmethod
-    def from_speed_rate(speed_cm_s, rate_deg_s, direction_deg=180.0, dtype=None):
-        """Speed and rate as Table 3 gives them; direction 180 deg = towards the SMS."""
-        dtype = dtype or jnp.result_type(float)
-        speed = jnp.asarray(speed_cm_s, dtype) / 100
-        ang = jnp.deg2rad(jnp.asarray(direction_deg, dtype))
-        return TargetInitialState(vx=speed * jnp.cos(ang), vy=speed * jnp.sin(ang),
-                                  rate=jnp.deg2rad(jnp.asarray(rate_deg_s, dtype)))
 
 
 @pytree_dataclass
@@ -91,26 +50,6 @@ class SimState:
     diverged_at: jax.Array  # s, or -1
 
 
-@pytree_dataclass
-class Accumulators:
-    """Running metrics over the manoeuvre, one row per signal of SIGNALS.
-
-    peak (K,) the maximum; integral (K,) the time integral (mean = integral / duration);
-    last_exceed (K,) the last time the signal was above its threshold (-1: never);
-    excess (K,) the time integral of max(signal - threshold, 0)^2 / threshold^2, a smooth
-    measure of violation; final (K,) the last value; first_contact, last_contact (n_arms,)
-    the first and last instant with a non-zero contact force (-1: never).
-    """
-
-    peak: jax.Array
-    integral: jax.Array
-    last_exceed: jax.Array
-    excess: jax.Array
-    final: jax.Array
-    first_contact: jax.Array
-    last_contact: jax.Array
-
-
 def initial_state(bundle: ModelBundle, ic: TargetInitialState, dtype) -> SimState:
     nv = bundle.nv
     lay = bundle.layout
@@ -119,25 +58,6 @@ def initial_state(bundle: ModelBundle, ic: TargetInitialState, dtype) -> SimStat
     return SimState(qpos=jnp.zeros(bundle.mj_model.nq, dtype), qvel=qvel,
                     ctrl=jnp.zeros(bundle.mj_model.nu, dtype), step=jnp.zeros((), jnp.int32),
                     diverged=jnp.zeros((), bool), diverged_at=jnp.asarray(-1.0, dtype))
-
-
-def initial_accumulators(n_arms: int, dtype) -> Accumulators:
-    k = len(SIGNALS)
-    return Accumulators(peak=jnp.full(k, -jnp.inf, dtype), integral=jnp.zeros(k, dtype),
-                        last_exceed=jnp.full(k, -1.0, dtype), excess=jnp.zeros(k, dtype),
-                        final=jnp.zeros(k, dtype), first_contact=jnp.full(n_arms, -1.0, dtype),
-                        last_contact=jnp.full(n_arms, -1.0, dtype))
-
-
-def signal_thresholds(s: Scenario, dtype=None) -> jax.Array:
-    """Per-signal threshold for last_exceed / excess (Section 4.1); inf where none."""
-    r = s.requirements
-    inf = math.inf
-    values = [r.max_contact_force, r.max_contact_force, r.distance_tolerance,
-              r.distance_tolerance, r.max_base_displacement,
-              math.radians(r.max_base_attitude_deg), r.max_target_speed_cm_s / 100,
-              math.radians(r.max_target_rate_deg_s), inf, inf, inf, inf]
-    return jnp.asarray(values, dtype or jnp.result_type(float))
 
 
 def _data_at(bundle: ModelBundle, template: mjx.Data, state: SimState) -> mjx.Data:
@@ -164,8 +84,8 @@ def _finish_step(bundle: ModelBundle, d: mjx.Data, ctrl, xfrc) -> mjx.Data:
     d = d.replace(ctrl=ctrl, qfrc_applied=qfrc)
     d = mjx.fwd_actuation(m, d)
     qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
-    d = d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=mjx_smooth.solve_m(m, d, qfrc_smooth))
-    if d._impl.efc_J.size == 0:
+    d = d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=solve_m(m, d, qfrc_smooth))
+    if not has_constraint_rows(d):
         d = d.replace(qacc=d.qacc_smooth)
     else:
         d = mjx.solve(m, d)
@@ -192,25 +112,6 @@ def _signals(bundle: ModelBundle, d: mjx.Data, plate_forces, gaps, ctrl) -> jax.
                    contact_law.safe_norm(tvel[:2]), jnp.abs(tvel[2])]),
         jnp.abs(ctrl[:3]), jnp.abs(ctrl[3:3 + n * bundle.scenario.arms.n_links]).sum()[None],
     ])
-
-
-def _accumulate(acc: Accumulators, sig, t, dt, thresholds, active) -> Accumulators:
-    finite_thr = jnp.isfinite(thresholds)
-    safe_thr = jnp.where(finite_thr, thresholds, 1.0)
-    over = sig > thresholds
-    excess = jnp.where(finite_thr, jnp.maximum(sig - safe_thr, 0.0) / safe_thr, 0.0) ** 2
-    n = acc.first_contact.shape[0]
-    touching = sig[:n] > 0
-    new = Accumulators(
-        peak=jnp.maximum(acc.peak, sig),
-        integral=acc.integral + sig * dt,
-        last_exceed=jnp.where(over, t, acc.last_exceed),
-        excess=acc.excess + excess * dt,
-        final=sig,
-        first_contact=jnp.where(touching & (acc.first_contact < 0), t, acc.first_contact),
-        last_contact=jnp.where(touching, t, acc.last_contact),
-    )
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, acc)
 
 
 def physics_step(bundle, template, gains: Gains, state: SimState, update_control: bool):
@@ -269,7 +170,7 @@ def chunk_body(bundle: ModelBundle, n_steps_chunk: int, log_every: int | None):
             t = state.step.astype(state.qpos.dtype) * dt
             active = state.step < total_steps
             new, sig = physics_step(bundle, template, gains, state, update_control=(j == 0))
-            acc = _accumulate(acc, sig, t, dt, thresholds, active)
+            acc = accumulate(acc, sig, t, dt, thresholds, active)
             state = jax.tree_util.tree_map(lambda a, b: jnp.where(active, a, b), new, state)
             state = state.replace(step=new.step)
         return (state, acc), sig
@@ -429,9 +330,7 @@ class Rollout:
             log_out = {k: v[:, keep] for k, v in log_out.items()}
         acc = jax.device_get(acc)
         return RolloutResult(
-            accumulators={k: np.asarray(getattr(acc, k)) for k in
-                          ("peak", "integral", "last_exceed", "excess", "final",
-                           "first_contact", "last_contact")},
+            accumulators={k: np.asarray(getattr(acc, k)) for k in ACCUMULATOR_FIELDS},
             diverged=np.asarray(state.diverged), diverged_at=np.asarray(state.diverged_at),
             final_qpos=np.asarray(state.qpos), final_qvel=np.asarray(state.qvel),
             duration=self.duration, log=log_out)

@@ -15,15 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
-import typing
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 
-class ScenarioError(ValueError):
-    """A scenario value or file that cannot describe a physical system."""
+from diffcapture.errors import InvalidGainError, NegativeGainError, ScenarioError
 
 
 @dataclass(frozen=True)
@@ -335,25 +331,59 @@ class Scenario:
 # ---------------------------------------------------------------------------------------
 # Validation
 
+# The virtual masses divide Eq. 6, so they must be > 0; every damping, stiffness and PD
+# gain may be 0 (that term switched off) but not negative.
+POSITIVE_GAINS = ("m_T", "m_R")
 
-def _require(ok: bool, name: str, allowed: str, value: Any) -> None:
+
+def check_gain(name: str, value: Any, where: str = "", n_arms: int | None = None):
+    """The one validator of gain values (scenario sections, gains files, grids, --gain).
+
+    `name` is the gain's key, optionally with its table (`impedance.m_T`); a value is a
+    finite number, > 0 for a virtual mass and >= 0 otherwise; with `n_arms`, a list of
+    one value per arm is allowed too. Returns the value as float (or list of floats);
+    raises NegativeGainError or InvalidGainError whose message starts with `where` (the
+    file or the grid row) and names the field and its allowed range.
+    """
+    key = name.rsplit(".", 1)[-1]
+    allowed = "a finite number > 0" if key in POSITIVE_GAINS else "a finite number >= 0"
+    if n_arms is not None:
+        allowed += f" (or a list of {n_arms}, one per arm)"
+    prefix = f"{where}: " if where else ""
+    message = f"{prefix}{name} = {value!r} is out of range: allowed {allowed}"
+    is_list = isinstance(value, (list, tuple))
+    if is_list and (n_arms is None or len(value) != n_arms):
+        raise InvalidGainError(message)
+    checked = []
+    for v in (value if is_list else [value]):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise InvalidGainError(message)
+        if v < 0:
+            raise NegativeGainError(message)
+        if key in POSITIVE_GAINS and v == 0:
+            raise InvalidGainError(message + " (Eq. 6 divides by a virtual mass)")
+        checked.append(float(v))
+    return checked if is_list else checked[0]
+
+
+def require(ok: bool, name: str, allowed: str, value: Any) -> None:
     if not ok:
         raise ScenarioError(f"{name} = {value!r} is out of range: allowed {allowed}")
 
 
 def _finite(name: str, value: Any) -> None:
-    _require(isinstance(value, (int, float)) and not isinstance(value, bool)
+    require(isinstance(value, (int, float)) and not isinstance(value, bool)
              and math.isfinite(value), name, "a finite number", value)
 
 
 def _positive(name: str, value: Any) -> None:
     _finite(name, value)
-    _require(value > 0, name, "> 0", value)
+    require(value > 0, name, "> 0", value)
 
 
 def _non_negative(name: str, value: Any) -> None:
     _finite(name, value)
-    _require(value >= 0, name, ">= 0", value)
+    require(value >= 0, name, ">= 0", value)
 
 
 def validate(s: Scenario) -> None:
@@ -361,8 +391,8 @@ def validate(s: Scenario) -> None:
     for name in ("size", "mass", "inertia"):
         _positive(f"base.{name}", getattr(s.base, name))
     arms = s.arms
-    _require(arms.n_links >= 1, "arms.links", "at least one link", arms.n_links)
-    _require(arms.n_arms == 2, "arms.mount_points", "exactly two arms", arms.n_arms)
+    require(arms.n_links >= 1, "arms.links", "at least one link", arms.n_links)
+    require(arms.n_arms == 2, "arms.mount_points", "exactly two arms", arms.n_arms)
     for i, link in enumerate(arms.links):
         p = f"arms.links[{i}]"
         _positive(f"{p}.mass", link.mass)
@@ -370,20 +400,20 @@ def validate(s: Scenario) -> None:
         _positive(f"{p}.inertia_about_joint", link.inertia_about_joint)
         if link.com_from_joint is not None:
             _non_negative(f"{p}.com_from_joint", link.com_from_joint)
-            _require(link.com_from_joint <= link.length, f"{p}.com_from_joint",
+            require(link.com_from_joint <= link.length, f"{p}.com_from_joint",
                      f"<= the link length {link.length}", link.com_from_joint)
         bound = link.mass * link.com_distance**2
-        _require(link.inertia_about_joint > bound, f"{p}.inertia_about_joint",
+        require(link.inertia_about_joint > bound, f"{p}.inertia_about_joint",
                  f"> m d^2 = {bound:.4g} kg m^2 for its centre of mass at "
                  f"d = {link.com_distance:.4g} m", link.inertia_about_joint)
     for k, point in enumerate(arms.mount_points):
-        _require(len(point) == 2, f"arms.mount_points[{k}]", "an (x, y) pair", point)
+        require(len(point) == 2, f"arms.mount_points[{k}]", "an (x, y) pair", point)
         for v in point:
             _finite(f"arms.mount_points[{k}]", v)
-    _require(len(arms.joint_angles_deg) == arms.n_arms, "arms.joint_angles_deg",
+    require(len(arms.joint_angles_deg) == arms.n_arms, "arms.joint_angles_deg",
              f"one list per arm ({arms.n_arms})", len(arms.joint_angles_deg))
     for k, angles in enumerate(arms.joint_angles_deg):
-        _require(len(angles) == arms.n_links, f"arms.joint_angles_deg[{k}]",
+        require(len(angles) == arms.n_links, f"arms.joint_angles_deg[{k}]",
                  f"{arms.n_links} angles (one per link)", angles)
         for v in angles:
             _finite(f"arms.joint_angles_deg[{k}]", v)
@@ -391,7 +421,7 @@ def validate(s: Scenario) -> None:
         _positive(f"plate.{name}", getattr(s.plate, name))
     if s.plate.thickness is not None:
         _positive("plate.thickness", s.plate.thickness)
-    _require(s.plate.plate_thickness > 0, "plate.inertia",
+    require(s.plate.plate_thickness > 0, "plate.inertia",
              f"> m h^2 / 12 = {s.plate.mass * s.plate.height**2 / 12:.4g} kg m^2 "
              "(or give plate.thickness)", s.plate.inertia)
     _positive("spring.rest_length", s.spring.rest_length)
@@ -405,186 +435,46 @@ def validate(s: Scenario) -> None:
     for name in ("vx_cm_s", "vy_cm_s", "rate_deg_s"):
         _finite(f"target_motion.{name}", getattr(s.target_motion, name))
     c = s.contact
-    _require(c.law in ("penalty", "mjx"), "contact.law", "'penalty' or 'mjx'", c.law)
+    require(c.law in ("penalty", "mjx"), "contact.law", "'penalty' or 'mjx'", c.law)
     _positive("contact.stiffness", c.stiffness)
     _finite("contact.exponent", c.exponent)
-    _require(1.0 <= c.exponent <= 3.0, "contact.exponent", "[1, 3]", c.exponent)
+    require(1.0 <= c.exponent <= 3.0, "contact.exponent", "[1, 3]", c.exponent)
     _non_negative("contact.damping", c.damping)
     _positive("contact.damping_depth", c.damping_depth)
     _non_negative("contact.friction", c.friction)
     _positive("contact.friction_velocity", c.friction_velocity)
-    _require(len(c.solref) == 2, "contact.solref", "two numbers", c.solref)
-    _require(len(c.solimp) == 3, "contact.solimp", "three numbers", c.solimp)
-    _require(isinstance(c.solver_iterations, int) and c.solver_iterations >= 1,
+    require(len(c.solref) == 2, "contact.solref", "two numbers", c.solref)
+    require(len(c.solimp) == 3, "contact.solimp", "three numbers", c.solimp)
+    require(isinstance(c.solver_iterations, int) and c.solver_iterations >= 1,
              "contact.solver_iterations", "an integer >= 1", c.solver_iterations)
-    for name in ("kp_T", "kp_R", "kd_T", "kd_R"):
-        _non_negative(f"base_pd.{name}", getattr(s.base_pd, name))
-    for name in ("m_T", "m_R"):
-        _positive(f"impedance.{name}", getattr(s.impedance, name))
-    for name in ("c_T", "k_T", "c_R", "k_R"):
-        _non_negative(f"impedance.{name}", getattr(s.impedance, name))
+    for section in ("impedance", "base_pd"):
+        values = getattr(s, section)
+        for f_ in dataclasses.fields(values):
+            check_gain(f"{section}.{f_.name}", getattr(values, f_.name))
     ctl = s.controller
-    _require(ctl.variant in ("paper", "reaction_aware"), "controller.variant",
+    require(ctl.variant in ("paper", "reaction_aware"), "controller.variant",
              "'paper' or 'reaction_aware'", ctl.variant)
     _non_negative("controller.pinv_damping", ctl.pinv_damping)
-    _require(isinstance(ctl.period_steps, int) and ctl.period_steps >= 1,
+    require(isinstance(ctl.period_steps, int) and ctl.period_steps >= 1,
              "controller.period_steps", "an integer >= 1", ctl.period_steps)
-    _require(isinstance(ctl.base_thrusters, bool), "controller.base_thrusters",
+    require(isinstance(ctl.base_thrusters, bool), "controller.base_thrusters",
              "true or false", ctl.base_thrusters)
     sim = s.simulation
     _positive("simulation.dt", sim.dt)
-    _require(sim.dt <= 0.01, "simulation.dt", "<= 0.01 s (the plate spring's period is 21 ms)",
+    require(sim.dt <= 0.01, "simulation.dt", "<= 0.01 s (the plate spring's period is 21 ms)",
              sim.dt)
     _positive("simulation.duration", sim.duration)
     for name in ("chunk_steps", "log_every"):
         v = getattr(sim, name)
-        _require(isinstance(v, int) and v >= 1, f"simulation.{name}", "an integer >= 1", v)
+        require(isinstance(v, int) and v >= 1, f"simulation.{name}", "an integer >= 1", v)
     r = s.requirements
     for f_ in dataclasses.fields(r):
         _positive(f"requirements.{f_.name}", getattr(r, f_.name))
-    _require(len(s.cost.reference_scales) == 7, "cost.reference_scales",
+    require(len(s.cost.reference_scales) == 7, "cost.reference_scales",
              "seven numbers (Eq. 16)", s.cost.reference_scales)
-    _require(len(s.cost.relevance) == 7, "cost.relevance", "seven numbers (Eq. 16)",
+    require(len(s.cost.relevance) == 7, "cost.relevance", "seven numbers (Eq. 16)",
              s.cost.relevance)
     for i, v in enumerate(s.cost.reference_scales):
         _positive(f"cost.reference_scales[{i}]", v)
     for i, v in enumerate(s.cost.relevance):
         _non_negative(f"cost.relevance[{i}]", v)
-
-
-# ---------------------------------------------------------------------------------------
-# TOML
-
-
-def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
-    """Builds dataclass `cls` from a TOML table, refusing unknown keys by name."""
-    if not isinstance(data, Mapping):
-        raise ScenarioError(f"{where} must be a table, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ScenarioError(f"unknown key {where}.{unknown[0]}: allowed keys are "
-                            f"{', '.join(sorted(known))}")
-    kwargs = {}
-    for key, value in data.items():
-        name = f"{where}.{key}"
-        hint = hints[key]
-        if key == "links":
-            if not isinstance(value, list):
-                raise ScenarioError(f"{name} must be an array of tables")
-            value = tuple(_build(Link, v, f"{name}[{i}]") for i, v in enumerate(value))
-        elif typing.get_origin(hint) is tuple or "tuple" in str(hint):
-            value = _as_tuple(value, name)
-        elif hint in (float, "float") or str(hint) in ("float", "float | None"):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ScenarioError(f"{name} = {value!r} is out of range: allowed a number")
-            value = float(value)
-        kwargs[key] = value
-    return cls(**kwargs)
-
-
-def _as_tuple(value: Any, name: str) -> tuple:
-    if not isinstance(value, list):
-        raise ScenarioError(f"{name} = {value!r} is out of range: allowed an array")
-    return tuple(_as_tuple(v, name) if isinstance(v, list) else
-                 (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
-                 for v in value)
-
-
-_SECTIONS = {f.name: f for f in dataclasses.fields(Scenario)}
-
-
-def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) -> Scenario:
-    """A scenario from nested tables; missing keys keep the values of `base`."""
-    base = base or Scenario()
-    unknown = sorted(set(data) - set(_SECTIONS))
-    if unknown:
-        raise ScenarioError(f"unknown section [{unknown[0]}]: allowed sections are "
-                            f"{', '.join(_SECTIONS)}")
-    sections = {}
-    for key, table in data.items():
-        current = getattr(base, key)
-        if not isinstance(table, Mapping):
-            raise ScenarioError(f"[{key}] must be a table")
-        merged = {f.name: getattr(current, f.name) for f in dataclasses.fields(current)}
-        built = _build(type(current), table, key)
-        merged.update({k: getattr(built, k) for k in table})
-        sections[key] = type(current)(**merged)
-    try:
-        return dataclasses.replace(base, **sections)
-    except TypeError as err:  # a wrong type deep in a value
-        raise ScenarioError(str(err)) from None
-
-
-def load_scenario(path: str | Path, base: Scenario | None = None) -> Scenario:
-    """Reads a scenario TOML file: sections named as the fields of `Scenario`."""
-    return scenario_from_dict(read_toml_file(path), base)
-
-
-def read_toml_file(path: str | Path) -> dict[str, Any]:
-    """A TOML file's tables; unreadable or invalid files raise ScenarioError naming it."""
-    path = Path(path)
-    try:
-        return tomllib.loads(path.read_text("utf-8"))
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
-    except OSError as err:
-        raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
-
-
-def parse_override(text: str) -> dict[str, Any]:
-    """`section.key=value` (value in TOML syntax) as a nested dict for scenario_from_dict."""
-    if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise ScenarioError(f"override {text!r}: expected section.key=value")
-    dotted, raw = text.split("=", 1)
-    section, key = dotted.strip().split(".", 1)
-    try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return {section: {key: value}}
-
-
-def scenario_to_dict(s: Scenario) -> dict[str, Any]:
-    """Plain nested dict of every value (for summary.json and TOML export)."""
-    return dataclasses.asdict(s)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (tuple, list)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else
-                                                 ("inf" if v > 0 else "-inf"))
-    return str(v)
-
-
-def scenario_to_toml(s: Scenario) -> str:
-    """The scenario as a TOML file that `load_scenario` reads back to the same values.
-
-    Derived defaults left at None (link centres of mass, plate thickness, target side)
-    are omitted, so they stay derived when masses or inertias are edited.
-    """
-    lines = []
-    for section in dataclasses.fields(s):
-        value = getattr(s, section.name)
-        lines.append(f"[{section.name}]")
-        for f_ in dataclasses.fields(value):
-            v = getattr(value, f_.name)
-            if v is None or f_.name == "links":
-                continue
-            lines.append(f"{f_.name} = {_toml_value(v)}")
-        if section.name == "arms":
-            for link in value.links:
-                lines.append("[[arms.links]]")
-                for f_ in dataclasses.fields(link):
-                    v = getattr(link, f_.name)
-                    if v is not None:
-                        lines.append(f"{f_.name} = {_toml_value(v)}")
-        lines.append("")
-    return "\n".join(lines)

@@ -1,15 +1,8 @@
-"""Plots and the animation of a capture, drawn on the host from logged signals and states.
+"""The system drawn in the plane: body poses from logged Q, the sketch of Figs. 5 and 11,
+and the animation of a capture.
 
-The time histories are the paper's Figs. 5-10 (nominal case; Figs. 11-16 are the same
-plots for its worst case, so every function takes the paper's figure number). Section 4.1
-thresholds are drawn as dashed horizontal lines. Body positions for the sketch and the
-animation come from C MuJoCo's `mj_kinematics` on the bundle's `mj_model`, one call per
-logged Q, so nothing here touches JAX.
-
-Nothing inside the library imports this module; the jobs (`diffcapture nominal`) do.
-Matplotlib is used through its object-oriented API only (`Figure`, no pyplot state):
-files are rendered by Agg whatever the session's interactive backend is, and nothing is
-ever shown on screen.
+Body positions come from C MuJoCo's `mj_kinematics` on the bundle's `mj_model`, one call
+per logged Q, so nothing here touches JAX.
 """
 
 from __future__ import annotations
@@ -26,25 +19,8 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
 from diffcapture.mjcf import ModelBundle
+from diffcapture.plots.style import ARM_COLOURS, BASE_COLOUR, TARGET_COLOUR, THRESHOLD_COLOUR
 from diffcapture.scenario import Scenario
-
-# Colours: one per arm, the base, the target, and the threshold lines.
-ARM_COLOURS = ("tab:blue", "tab:orange")
-BASE_COLOUR = "0.55"
-TARGET_COLOUR = "tab:red"
-THRESHOLD_COLOUR = "tab:red"
-MARKER_COLOUR = "0.35"
-
-# The figures in the paper's order (Figs. 5-10 nominal, 11-16 worst case).
-FIGURE_NAMES = ("sketch", "contact_force", "base_displacement", "base_attitude",
-                "target_speed", "target_rate")
-ANIMATION_FILE = "capture.gif"
-
-
-def figure_file(paper_figure: int, name: str) -> str:
-    """File name of one figure, e.g. fig06_contact_force.png."""
-    return f"fig{paper_figure:02d}_{name}.png"
-
 
 # ---------------------------------------------------------------------------------------
 # Body positions from logged Q (C MuJoCo kinematics)
@@ -238,138 +214,6 @@ def plot_system_sketch(bundle: ModelBundle, poses: SystemPoses,
 
 
 # ---------------------------------------------------------------------------------------
-# Time histories (Figs. 6-10)
-
-
-def _threshold(ax, value: float, label: str, *, both_signs: bool = False) -> None:
-    # Under the signal (zorder 1.5 < 2), so a signal that settles on it stays visible.
-    ax.axhline(value, color=THRESHOLD_COLOUR, ls="--", lw=1.2, label=label, zorder=1.5)
-    if both_signs:
-        ax.axhline(-value, color=THRESHOLD_COLOUR, ls="--", lw=1.2, zorder=1.5)
-
-
-def _marker(ax, t: float | None, label: str, ls=":", color: str = MARKER_COLOUR) -> None:
-    if t is not None and np.isfinite(t):
-        ax.axvline(t, color=color, ls=ls, lw=1.0, label=label)
-
-
-def _time_figure(zoom: bool) -> tuple[Figure, list]:
-    if zoom:
-        fig = Figure(figsize=(7.5, 6.2), dpi=110, layout="constrained")
-        axes = list(fig.subplots(2, 1, sharex=True, height_ratios=(3, 2)))
-    else:
-        fig = Figure(figsize=(7.5, 4.2), dpi=110, layout="constrained")
-        axes = [fig.subplots()]
-    for ax in axes:
-        ax.grid(True, lw=0.3, alpha=0.6)
-    axes[-1].set_xlabel("time (s)")
-    return fig, axes
-
-
-def _finish(fig: Figure, axes: list, title: str, ylabel: str, threshold: float,
-            duration: float, zoom: bool) -> Figure:
-    for ax in axes:
-        ax.set_ylabel(ylabel)
-        ax.set_xlim(0.0, duration)
-    axes[0].set_title(title)
-    axes[0].legend(loc="upper right", fontsize=8)
-    if zoom:
-        axes[1].set_ylim(0.0, 2.0 * threshold)
-        axes[1].set_title("detail near the threshold", fontsize=9)
-    lo, hi = axes[0].get_ylim()
-    axes[0].set_ylim(0.0, max(hi, 1.15 * threshold))  # magnitudes; Fig. 8 resets it
-    return fig
-
-
-def plot_contact_forces(time: np.ndarray, signals: Mapping[str, np.ndarray], scenario: Scenario,
-                        *, contact_lost_at: Sequence[float] | None = None,
-                        hold_from: float | None = None, paper_figure: int = 6,
-                        case: str = "nominal case") -> Figure:
-    """Fig. 6: contact force magnitude on each plate (N), requirement 1 threshold."""
-    fig, axes = _time_figure(zoom=True)
-    n_arms = scenario.arms.n_arms
-    thr = scenario.requirements.max_contact_force
-    for ax in axes:
-        for k in range(n_arms):
-            ax.plot(time, signals[f"contact_force_arm{k + 1}"], color=ARM_COLOURS[k % 2],
-                    lw=1.0, label=f"arm {k + 1}")
-        _threshold(ax, thr, f"requirement 1: {thr:g} N")
-        for k, t in enumerate(contact_lost_at if contact_lost_at is not None else []):
-            _marker(ax, t, f"arm {k + 1} loses contact ({t:.1f} s)", ls=":",
-                    color=ARM_COLOURS[k % 2])
-        _marker(ax, hold_from, f"requirements 1 and 4 hold from {hold_from:.1f} s"
-                if hold_from is not None and np.isfinite(hold_from) else "", ls="-.")
-    return _finish(fig, axes, f"Fig. {paper_figure}. Contact force magnitude on the plates "
-                   f"({case})", "contact force (N)", thr, float(time[-1]), zoom=True)
-
-
-def plot_base_displacement(time: np.ndarray, signals: Mapping[str, np.ndarray],
-                           scenario: Scenario, *, paper_figure: int = 7,
-                           case: str = "nominal case") -> Figure:
-    """Fig. 7: magnitude of the base centre-of-mass displacement (cm), requirement 3."""
-    fig, axes = _time_figure(zoom=False)
-    thr = 100.0 * scenario.requirements.max_base_displacement
-    ax = axes[0]
-    ax.plot(time, 100.0 * np.asarray(signals["base_displacement"]), color="tab:green", lw=1.2,
-            label="base centre of mass")
-    _threshold(ax, thr, f"requirement 3: {thr:g} cm")
-    return _finish(fig, axes, f"Fig. {paper_figure}. Base centre-of-mass displacement "
-                   f"magnitude ({case})", "displacement (cm)", thr, float(time[-1]),
-                   zoom=False)
-
-
-def plot_base_attitude(time: np.ndarray, base_angle: np.ndarray, scenario: Scenario, *,
-                       paper_figure: int = 8, case: str = "nominal case") -> Figure:
-    """Fig. 8: the base attitude angle from the inertial x axis (deg, signed), req. 3.
-
-    `base_angle` is the base's rotation coordinate (rad), signed, as the paper plots it.
-    """
-    fig, axes = _time_figure(zoom=False)
-    thr = scenario.requirements.max_base_attitude_deg
-    ax = axes[0]
-    ax.plot(time, np.degrees(base_angle), color="tab:purple", lw=1.2, label="base attitude")
-    _threshold(ax, thr, f"requirement 3: \u00b1{thr:g} deg", both_signs=True)
-    ax.axhline(0.0, color="0.3", lw=0.5)
-    fig = _finish(fig, axes, f"Fig. {paper_figure}. Base attitude angle from the inertial x "
-                  f"axis ({case})", "attitude (deg)", thr, float(time[-1]), zoom=False)
-    lo, hi = ax.get_ylim()
-    ax.set_ylim(min(lo, -1.15 * thr), max(hi, 1.15 * thr))
-    return fig
-
-
-def plot_target_speed(time: np.ndarray, signals: Mapping[str, np.ndarray], scenario: Scenario,
-                      *, hold_from: float | None = None, paper_figure: int = 9,
-                      case: str = "nominal case") -> Figure:
-    """Fig. 9: the target centre-of-mass speed (cm/s), requirement 4."""
-    fig, axes = _time_figure(zoom=True)
-    thr = scenario.requirements.max_target_speed_cm_s
-    for ax in axes:
-        ax.plot(time, 100.0 * np.asarray(signals["target_speed"]), color="tab:brown", lw=1.2,
-                label="target speed")
-        _threshold(ax, thr, f"requirement 4: {thr:g} cm/s")
-        _marker(ax, hold_from, f"requirements 1 and 4 hold from {hold_from:.1f} s"
-                if hold_from is not None and np.isfinite(hold_from) else "", ls="-.")
-    return _finish(fig, axes, f"Fig. {paper_figure}. Target centre-of-mass speed ({case})",
-                   "speed (cm/s)", thr, float(time[-1]), zoom=True)
-
-
-def plot_target_rate(time: np.ndarray, signals: Mapping[str, np.ndarray], scenario: Scenario,
-                     *, hold_from: float | None = None, paper_figure: int = 10,
-                     case: str = "nominal case") -> Figure:
-    """Fig. 10: the target's angular rate magnitude (deg/s), requirement 4."""
-    fig, axes = _time_figure(zoom=True)
-    thr = scenario.requirements.max_target_rate_deg_s
-    for ax in axes:
-        ax.plot(time, np.degrees(np.asarray(signals["target_rate"])), color="tab:cyan",
-                lw=1.2, label="target angular rate")
-        _threshold(ax, thr, f"requirement 4: {thr:g} deg/s")
-        _marker(ax, hold_from, f"requirements 1 and 4 hold from {hold_from:.1f} s"
-                if hold_from is not None and np.isfinite(hold_from) else "", ls="-.")
-    return _finish(fig, axes, f"Fig. {paper_figure}. Target angular rate ({case})",
-                   "angular rate (deg/s)", thr, float(time[-1]), zoom=True)
-
-
-# ---------------------------------------------------------------------------------------
 # Animation
 
 
@@ -463,50 +307,3 @@ def write_capture_animation(bundle: ModelBundle, poses: SystemPoses,
     gif[0].save(str(path), save_all=True, append_images=gif[1:], duration=int(1000 / fps),
                 loop=0, optimize=False)
     return len(frames)
-
-
-def write_figures(out: str | Path, bundle: ModelBundle, time: np.ndarray, qpos: np.ndarray,
-                  signals: Mapping[str, np.ndarray], *,
-                  contact_lost_at: Sequence[float] | None = None,
-                  hold_from: float | None = None, case: str = "nominal case",
-                  first_figure: int = 5, animation: bool = True, fps: int = 10) -> list[Path]:
-    """Figs. 5-10 as PNG (and the GIF) in `out`; returns the paths written.
-
-    `time` (T,), `qpos` (T, nq) and `signals` (name -> (T,)) are one environment's log.
-    `first_figure` is the paper's number of the sketch (5 nominal, 11 worst case).
-    """
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    s = bundle.scenario
-    t0, q0 = with_initial_pose(time, qpos)
-    poses = system_poses(bundle, t0, q0)
-    lay = bundle.layout
-    base_angle = np.asarray(qpos)[:, lay.base_dofs[2]]
-    n = first_figure
-    figures = {
-        "sketch": plot_system_sketch(bundle, poses, sketch_instants(float(t0[-1])),
-                                     paper_figure=n, case=case),
-        "contact_force": plot_contact_forces(time, signals, s,
-                                             contact_lost_at=contact_lost_at,
-                                             hold_from=hold_from, paper_figure=n + 1,
-                                             case=case),
-        "base_displacement": plot_base_displacement(time, signals, s, paper_figure=n + 2,
-                                                    case=case),
-        "base_attitude": plot_base_attitude(time, base_angle, s, paper_figure=n + 3,
-                                            case=case),
-        "target_speed": plot_target_speed(time, signals, s, hold_from=hold_from,
-                                          paper_figure=n + 4, case=case),
-        "target_rate": plot_target_rate(time, signals, s, hold_from=hold_from,
-                                        paper_figure=n + 5, case=case),
-    }
-    written = []
-    for offset, name in enumerate(FIGURE_NAMES):
-        fig = figures[name]
-        path = out / figure_file(n + offset, name)
-        fig.savefig(path)
-        written.append(path)
-    if animation:
-        path = out / ANIMATION_FILE
-        write_capture_animation(bundle, poses, time, signals, path, fps=fps)
-        written.append(path)
-    return written

@@ -1,0 +1,312 @@
+"""The one executor of batched rollouts: sweeps, tuning references and benchmarks all run
+their (gain set, target initial state) batches through `run_batch`.
+
+A batch is cut into equal chunks of at most `max_batch` elements (the last one padded),
+each chunk is sharded over every local device along its batch axis (`jax.make_mesh`,
+`NamedSharding`) and, with a cache folder, its results are written atomically to
+`DIR/<key>/` as soon as it finishes. The key hashes everything the numbers depend on
+(scenario, duration, dtype, the batch's inputs, the chunk layout), so a run started again
+with the same arguments loads the finished chunks and computes only the rest, and gives
+the same results as an uninterrupted run. Each element is independent (the rollout
+freezes and flags an element that diverges), so one bad gain set changes nothing else in
+its chunk. Progress and time estimates are reported from the host between chunks.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffcapture.conditions import TargetInitialState, repeated_nominal
+from diffcapture.control import Gains
+from diffcapture.errors import EmptyRangeError, GridError
+from diffcapture.gains_io import gains_batch, scenario_gains
+from diffcapture.mjcf import build_model
+from diffcapture.rollout import Rollout, RolloutResult
+from diffcapture.scenario import Scenario
+from diffcapture.scenario_io import scenario_to_dict
+
+# Elements per chunk when the user gives no --max-batch: a CPU gains nothing from wide
+# batches beyond its cores' vector units, a GPU needs thousands to fill (mjx-facts.md).
+DEFAULT_MAX_BATCH = {"cpu": 64, "gpu": 8192}
+
+_CHUNK_FORMAT = 1  # bump when the chunk file contents change
+
+
+@dataclass(frozen=True)
+class ChunkLayout:
+    """How a batch of `n` elements is cut: `n_chunks` chunks of `size` (last padded)."""
+
+    n: int
+    size: int
+    n_chunks: int
+
+    @staticmethod
+    def plan(n: int, max_batch: int, n_devices: int = 1) -> "ChunkLayout":
+        """As few chunks as `max_batch` allows, balanced, each a multiple of n_devices."""
+        if n < 1:
+            raise EmptyRangeError("a sweep needs at least one element")
+        if max_batch < 1:
+            raise GridError(f"max_batch = {max_batch}: allowed >= 1")
+        n_chunks = -(-n // max_batch)
+        size = -(-n // n_chunks)
+        size = -(-size // n_devices) * n_devices
+        return ChunkLayout(n=n, size=size, n_chunks=-(-n // size))
+
+    def bounds(self, c: int) -> tuple[int, int]:
+        return c * self.size, min((c + 1) * self.size, self.n)
+
+
+def default_max_batch() -> int:
+    return DEFAULT_MAX_BATCH.get(jax.default_backend(), DEFAULT_MAX_BATCH["gpu"])
+
+
+def batch_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh:
+    """A one-axis mesh ("batch") over the given or every local device."""
+    devices = list(devices) if devices is not None else jax.local_devices()
+    return jax.make_mesh((len(devices),), ("batch",), devices=devices,
+                         axis_types=(jax.sharding.AxisType.Auto,))
+
+
+@functools.lru_cache(maxsize=4)
+def _rollout(scenario: Scenario, duration: float, dtype_name: str,
+             devices: tuple) -> Rollout:
+    """One compiled rollout per (scenario, duration, dtype, devices), shared by sweeps,
+    its batch sharded over the devices."""
+    return Rollout(build_model(scenario), duration=duration, dtype=jnp.dtype(dtype_name),
+                   mesh=batch_mesh(devices))
+
+
+def _digest(tree) -> str:
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(tree):
+        a = np.ascontiguousarray(np.asarray(leaf, np.float64))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def sweep_key(scenario: Scenario, duration: float, dtype_name: str, gains: Gains,
+              ics: TargetInitialState, layout: ChunkLayout) -> str:
+    """Hash of everything a sweep's numbers depend on (not of the devices it runs on)."""
+    payload = json.dumps({
+        "format": _CHUNK_FORMAT,
+        "scenario": scenario_to_dict(scenario),
+        "duration": duration,
+        "dtype": dtype_name,
+        "gains": _digest(gains),
+        "ics": _digest(ics),
+        "layout": [layout.n, layout.size, layout.n_chunks],
+    }, sort_keys=True, default=str)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+_RESULT_ARRAYS = ("diverged", "diverged_at", "final_qpos", "final_qvel")
+
+
+def _save_chunk(path: Path, result: RolloutResult, keep: int) -> None:
+    """Atomic: written beside its final name, then renamed over it."""
+    arrays = {f"acc_{k}": v[:keep] for k, v in result.accumulators.items()}
+    arrays.update({k: getattr(result, k)[:keep] for k in _RESULT_ARRAYS})
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _load_chunk(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _slice_pad(tree, lo: int, hi: int, size: int):
+    """Elements lo:hi, padded to `size` by repeating the last one (pads are dropped)."""
+    def f(a):
+        a = np.asarray(a)[lo:hi]
+        if hi - lo < size:
+            a = np.concatenate([a, np.repeat(a[-1:], size - (hi - lo), axis=0)])
+        return a
+    return jax.tree_util.tree_map(f, tree)
+
+
+@dataclass
+class BatchRun:
+    """What `run_batch` returns: the merged RolloutResult and how it was obtained."""
+
+    result: RolloutResult
+    key: str
+    layout: ChunkLayout
+    n_devices: int
+    computed_chunks: list[int] = field(default_factory=list)
+    chunk_wall_s: list[float] = field(default_factory=list)
+
+
+Progress = Callable[[float, int], None]
+
+
+class IncompleteSweep(RuntimeError):
+    """Raised by a `part` of a sweep once its own chunks are saved but others are not."""
+
+    def __init__(self, missing: list[int], n_chunks: int):
+        self.missing = missing
+        super().__init__(f"{len(missing)} of {n_chunks} chunks are not finished yet (other "
+                         "parts); run again once every part is done to merge")
+
+
+def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
+              duration: float | None = None, max_batch: int | None = None,
+              cache_dir: str | Path | None = None, progress: Progress | None = None,
+              devices: Sequence[jax.Device] | None = None, dtype=None,
+              part: tuple[int, int] | None = None) -> BatchRun:
+    """Rolls out every (gains[i], ics[i]) pair (numpy-valued, leading batch axis).
+
+    The batch runs in `ChunkLayout.plan(n, max_batch, n_devices)` chunks, each sharded
+    over `devices` (default: every local device). With `cache_dir`, each finished chunk is
+    saved atomically under cache_dir/<key>/ and reused by a later call with the same
+    arguments. `progress(chunks_done, n_chunks)` is called on the host with fractional
+    values while a chunk runs and with the whole number once it is saved.
+
+    `part = (i, n)` computes only the chunks c with c % n == i (one of n hosts or jobs
+    sharing `cache_dir`), and raises IncompleteSweep if, after that, chunks of other
+    parts are still missing.
+    """
+    duration = float(scenario.simulation.duration if duration is None else duration)
+    dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
+    devices = tuple(devices) if devices is not None else tuple(jax.local_devices())
+    n_dev = len(devices)
+    n = int(np.asarray(ics.vx).shape[0])
+    layout = ChunkLayout.plan(n, max_batch or default_max_batch(), n_dev)
+    key = sweep_key(scenario, duration, dtype_name, gains, ics, layout)
+    chunk_dir = None
+    if cache_dir is not None:
+        chunk_dir = Path(cache_dir) / key
+        chunk_dir.mkdir(parents=True, exist_ok=True)
+        manifest = chunk_dir / "manifest.json"
+        if not manifest.exists():
+            tmp = manifest.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"key": key, "n": n, "chunk_size": layout.size,
+                                       "n_chunks": layout.n_chunks, "duration": duration,
+                                       "dtype": dtype_name}, indent=1))
+            os.replace(tmp, manifest)
+    if part is not None:
+        i, m = part
+        if cache_dir is None or not (m >= 1 and 0 <= i < m):
+            raise GridError(f"part {i}/{m}: needs a cache folder and 0 <= i < n")
+    rollout = None
+    missing: list[int] = []
+    pieces: list[dict[str, np.ndarray]] = []
+    run = BatchRun(result=None, key=key, layout=layout, n_devices=n_dev)  # type: ignore
+    for c in range(layout.n_chunks):
+        lo, hi = layout.bounds(c)
+        path = chunk_dir / f"chunk_{c:05d}.npz" if chunk_dir is not None else None
+        if path is not None and path.exists():
+            pieces.append(_load_chunk(path))
+        elif part is not None and c % part[1] != part[0]:
+            missing.append(c)
+            continue
+        else:
+            if rollout is None:
+                rollout = _rollout(scenario, duration, dtype_name, devices)
+            t0 = time.perf_counter()
+            g = _slice_pad(gains, lo, hi, layout.size)
+            x = _slice_pad(ics, lo, hi, layout.size)
+            inner = None
+            if progress is not None:
+                inner = lambda done, total, c=c: progress(c + 0.999 * done / total,  # noqa
+                                                          layout.n_chunks)
+            res = rollout(g, x, progress=inner)
+            keep = hi - lo
+            piece = {f"acc_{k}": v[:keep] for k, v in res.accumulators.items()}
+            piece.update({k: getattr(res, k)[:keep] for k in _RESULT_ARRAYS})
+            if path is not None:
+                _save_chunk(path, res, keep)
+            pieces.append(piece)
+            run.computed_chunks.append(c)
+            run.chunk_wall_s.append(time.perf_counter() - t0)
+        if progress is not None:
+            progress(float(c + 1), layout.n_chunks)
+    if part is not None:
+        missing = [c for c in missing
+                   if not (chunk_dir / f"chunk_{c:05d}.npz").exists()]  # done meanwhile
+        if missing:
+            raise IncompleteSweep(missing, layout.n_chunks)
+        full = run_batch(scenario, gains, ics, duration=duration, max_batch=max_batch,
+                         cache_dir=cache_dir, devices=devices, dtype=dtype)
+        full.computed_chunks, full.chunk_wall_s = run.computed_chunks, run.chunk_wall_s
+        return full
+    merged = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
+    run.result = RolloutResult(
+        accumulators={k[4:]: v for k, v in merged.items() if k.startswith("acc_")},
+        **{k: merged[k] for k in _RESULT_ARRAYS}, duration=duration)
+    return run
+
+
+class ProgressBar:
+    """A one-line progress bar with ETA over chunks, on stderr.
+
+    The ETA is extrapolated from the chunks computed in this run only: a chunk loaded
+    from an earlier run arrives as a whole number with no fractional update before it.
+    """
+
+    def __init__(self, label: str, stream=None, width: int = 30):
+        self.label = label
+        self.stream = stream or sys.stderr
+        self.width = width
+        self._t0 = time.perf_counter()
+        self._loaded = 0.0
+        self._prev_whole = 0.0
+        self._saw_fraction = False
+        self._tty = getattr(self.stream, "isatty", lambda: False)()
+
+    def __call__(self, done: float, total: int) -> None:
+        whole = float(done).is_integer()
+        if whole:
+            if not self._saw_fraction:
+                self._loaded += done - self._prev_whole
+            self._prev_whole, self._saw_fraction = done, False
+        else:
+            self._saw_fraction = True
+            if not self._tty:
+                return
+        elapsed = time.perf_counter() - self._t0
+        computed = done - self._loaded
+        remaining = total - done
+        eta = "0:00:00" if remaining <= 0 else (
+            "?" if computed <= 0 else _hms(elapsed / computed * remaining))
+        fill = int(round(done / total * self.width)) if total else self.width
+        line = (f"{self.label} [{'#' * fill}{'.' * (self.width - fill)}] "
+                f"{done:.1f}/{total} chunks  elapsed {_hms(elapsed)}  ETA {eta}")
+        end = "\n" if remaining <= 0 or not self._tty else ""
+        self.stream.write(("\r" if self._tty else "") + line + end)
+        self.stream.flush()
+
+
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def estimate_seconds(scenario: Scenario, n_elements: int, duration: float | None = None,
+                     max_batch: int | None = None, devices=None, dtype=None) -> float:
+    """Wall time that `run_batch` of `n_elements` rollouts will take here (compilation
+    not counted), from one timed time-chunk of the very function the sweep will run, so
+    the probe's compilation is not wasted."""
+    duration = float(scenario.simulation.duration if duration is None else duration)
+    dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
+    devices = tuple(devices) if devices is not None else tuple(jax.local_devices())
+    layout = ChunkLayout.plan(n_elements, max_batch or default_max_batch(), len(devices))
+    rollout = _rollout(scenario, duration, dtype_name, devices)
+    g = gains_batch([scenario_gains(scenario)] * layout.size, scenario.arms.n_arms)
+    x = repeated_nominal(scenario, layout.size)
+    per_step = rollout.seconds_per_step(g, x)
+    return per_step * rollout.total_steps * layout.n_chunks

@@ -1,0 +1,53 @@
+"""`diffcapture grid`: a gain grid (Table 2 by default) on the nominal case, in one batch,
+and its best set."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from diffcapture.cli.common import (DEFAULT_GRID_DIR, add_batch_arguments,
+                                    add_scenario_arguments, chunk_cache, progress_bar,
+                                    run_in_parts, scenario_from_args)
+
+
+def register(sub) -> None:
+    g = sub.add_parser(
+        "grid", help="run a gain grid (default: the paper's Table 2) and pick the best set",
+        description="Runs every gain set of a grid on the scenario's nominal target motion "
+                    "in one batch; writes grid.csv, grid.md, best.toml and summary.json.")
+    g.add_argument("--out", metavar="DIR", default=str(DEFAULT_GRID_DIR),
+                   help=f"output folder (default {DEFAULT_GRID_DIR})")
+    g.add_argument("--grid", metavar="FILE",
+                   help="a .csv of gain sets or a .toml Cartesian product (default: Table 2)")
+    add_scenario_arguments(g)
+    add_batch_arguments(g)
+    g.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from diffcapture.grids import load_grid, table2_grid
+    from diffcapture.reports.sweeps import write_grid_outputs
+    from diffcapture.sweep import run_grid
+
+    scenario = scenario_from_args(args)
+    grid = load_grid(args.grid, scenario) if args.grid else table2_grid(scenario)
+    out = Path(args.out)
+    cache = chunk_cache(args, out)
+    res = run_in_parts(args, lambda part: run_grid(
+        grid, scenario, duration=args.duration, max_batch=args.max_batch, cache_dir=cache,
+        progress=progress_bar(args, "grid"), part=part))
+    if res is None:
+        return 0
+    summary = write_grid_outputs(res, scenario, out)
+    print(f"{summary['n_passed']} of {summary['n_sets']} gain sets met every requirement "
+          f"({summary['n_diverged']} diverged); {res.wall_s:.1f} s wall")
+    agree = summary["agreement"]
+    if agree:
+        print(f"agreement with the paper's Table 2: {agree['agree']} of {agree['of']}")
+    if summary["best"]:
+        print(f"best set: {summary['best']['set']} (J = {summary['best']['J']:.4g}) "
+              f"-> {out / 'best.toml'}")
+    else:
+        print("no set met every requirement: no best.toml written")
+    print(f"wrote {out / 'grid.csv'}, {out / 'grid.md'}, {out / 'summary.json'}")
+    return 0

@@ -1,0 +1,97 @@
+"""`diffcapture nominal`: the nominal capture of Section 4 with one gain set, and its
+outputs (Figs. 5-10, an animation, summary.json, trajectory.npz, a table on stdout).
+
+The gain set is the scenario's `[impedance]` / `[base_pd]` defaults (the Table 2 row
+1:50:0.05 until the grid picks a best set), a gains TOML file (`--gains`, the format the
+grid and tune jobs write as best.toml) and `--gain name=value` overrides, in that order.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import replace
+
+from diffcapture.cli.common import GRID_BEST, add_scenario_arguments, scenario_from_args
+from diffcapture.errors import ScenarioError
+
+DEFAULT_OUT = "runs/nominal"
+
+
+def _progress_printer(duration: float, steps_total: int):
+    t0 = time.perf_counter()
+    tty = sys.stderr.isatty()
+
+    def progress(done: int, total: int) -> None:
+        wall = time.perf_counter() - t0
+        line = (f"nominal: {duration * done / total:6.1f} / {duration:g} s simulated, "
+                f"{wall:6.1f} s wall")
+        end = "\r" if tty and done < total else "\n"
+        print(line, end=end, file=sys.stderr, flush=True)
+
+    return progress
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "nominal", help="run the nominal capture (Section 4) and write Figs. 5-10, an "
+                        "animation, summary.json and trajectory.npz",
+        description="Runs the nominal capture of Section 4 with one gain set and writes "
+                    "Figs. 5-10 (PNG), capture.gif, summary.json, trajectory.npz and "
+                    "gains.toml. Runs on the CPU in JAX's default float type (float32; "
+                    "set JAX_ENABLE_X64=1 for float64).")
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+                   help=f"output folder (default {DEFAULT_OUT})")
+    add_scenario_arguments(p)
+    p.add_argument("--gains", metavar="FILE",
+                   help="gains TOML file: [impedance] m_T c_T k_T m_R c_R k_R (a number or "
+                        "one per arm), optional [base_pd] kp_T kp_R kd_T kd_R (e.g. a grid "
+                        "or tune best.toml); default runs/grid/best.toml when `diffcapture grid` has "
+                        "written it, else the scenario's [impedance]/[base_pd]")
+    p.add_argument("--gain", metavar="NAME=VALUE", action="append", default=[],
+                   dest="gain_overrides",
+                   help="override one gain, e.g. m_T=20 or c_T=[500,600] (repeatable)")
+    p.add_argument("--duration", type=float, metavar="SECONDS",
+                   help="simulated time (default simulation.duration, 60 s)")
+    p.add_argument("--contact", choices=("penalty", "mjx"),
+                   help="contact law (default contact.law)")
+    p.add_argument("--platform", choices=("cpu", "default"), default="cpu",
+                   help="where to run: cpu (default) or JAX's default device (a GPU if any)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import jax
+
+    from diffcapture.gains_io import (default_gain_tables, merge_gain_tables,
+                                      parse_gain_override, read_gain_tables)
+    from diffcapture.nominal import requirement_rows, run_nominal
+    from diffcapture.reports.nominal import format_table, write_outputs
+
+    t_start = time.perf_counter()
+    s = scenario_from_args(args)
+    if args.duration is not None:
+        if not (math.isfinite(args.duration) and args.duration > 0):
+            raise ScenarioError(f"--duration = {args.duration!r} is out of range: allowed > 0")
+        s = s.replace(simulation=replace(s.simulation, duration=float(args.duration)))
+    if args.contact is not None:
+        s = s.replace(contact=replace(s.contact, law=args.contact))
+    gains_path = args.gains
+    if gains_path is None and GRID_BEST.exists():
+        gains_path = str(GRID_BEST)
+        print(f"nominal: gains from {gains_path} (the grid's best set)", file=sys.stderr)
+    tables = (read_gain_tables(gains_path, s) if gains_path else default_gain_tables(s))
+    for text in args.gain_overrides:
+        tables = merge_gain_tables(tables, parse_gain_override(text), s, f"--gain {text}")
+    device = jax.devices("cpu")[0] if args.platform == "cpu" else jax.devices()[0]
+    print(f"nominal: {s.simulation.duration:g} s on {device.platform} "
+          f"({device.device_kind}), compiling...", file=sys.stderr, flush=True)
+    bundle, result, ev, timings = run_nominal(
+        s, tables, device=device, progress=_progress_printer(s.simulation.duration, s.n_steps))
+    summary = write_outputs(args.out, bundle, result, ev, tables, device, timings)
+    print(format_table(requirement_rows(result, ev, s), ev))
+    print(f"wall time {time.perf_counter() - t_start:.1f} s (simulation "
+          f"{timings['simulate_s']:.1f} s incl. compile, outputs {timings['outputs_s']:.1f} s), "
+          f"{summary['dtype']} on {device.platform}; wrote {args.out}/")
+    return 0

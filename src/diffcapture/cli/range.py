@@ -1,0 +1,98 @@
+"""`diffcapture range`: where a gain set meets the Section 4.1 requirements over the
+target's initial speed and rate: Table 3's layout by default, finer maps and velocity
+directions on request, as Markdown, CSV and heatmaps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from diffcapture.cli.common import (DEFAULT_GRID_DIR, DEFAULT_RANGE_DIR, GRID_BEST,
+                                    add_batch_arguments, add_scenario_arguments, chunk_cache,
+                                    duration_words, progress_bar, run_in_parts,
+                                    scenario_from_args)
+
+
+def register(sub) -> None:
+    r = sub.add_parser(
+        "range", help="applicability range of a gain set over the target's initial state",
+        description="Table 3's layout (speed 2.5-12.5 cm/s x rate 0.5-3 deg/s) with the "
+                    "best gain set of `diffcapture grid`; --fine N M for a finer map.")
+    r.add_argument("--out", metavar="DIR", default=str(DEFAULT_RANGE_DIR),
+                   help=f"output folder (default {DEFAULT_RANGE_DIR})")
+    r.add_argument("--gains", metavar="FILE", action="append", default=[],
+                   help="gains TOML ([impedance], [base_pd]); repeat to compare sets "
+                        f"(default: {DEFAULT_GRID_DIR / 'best.toml'} if it exists, else the "
+                        "scenario's gains)")
+    r.add_argument("--fine", nargs=2, type=int, metavar=("N", "M"),
+                   help="also a map of N speeds x M rates over Table 3's ranges")
+    r.add_argument("--directions", type=int, default=1, metavar="K",
+                   help="velocity directions in the fine map, spread over 180 +- "
+                        "--direction-span deg (default 1: head-on)")
+    r.add_argument("--direction-span", type=float, default=45.0, metavar="DEG",
+                   help="half-width of the direction range (default 45)")
+    add_scenario_arguments(r)
+    add_batch_arguments(r)
+    r.set_defaults(func=run)
+
+
+def _gain_sets(args, scenario):
+    from diffcapture.gains_io import load_gains_row, scenario_gains
+
+    paths = list(args.gains)
+    if not paths and GRID_BEST.exists():
+        paths = [str(GRID_BEST)]
+        print(f"gains: {paths[0]} (the grid's best set)")
+    if not paths:
+        print("gains: the scenario's [impedance] and [base_pd] values (no best.toml found)")
+        return [("scenario", scenario_gains(scenario))]
+    sets, seen = [], set()
+    for p in paths:
+        label = Path(p).stem
+        while label in seen:
+            label += "'"
+        seen.add(label)
+        sets.append((label, load_gains_row(p, scenario)))
+    return sets
+
+
+def run(args) -> int:
+    import jax
+
+    from diffcapture.batch import estimate_seconds
+    from diffcapture.conditions import fine_layout, table3_layout
+    from diffcapture.plots.maps import plot_maps
+    from diffcapture.reports.sweeps import write_applicability_outputs
+    from diffcapture.sweep import run_applicability
+
+    scenario = scenario_from_args(args)
+    sets = _gain_sets(args, scenario)
+    out = Path(args.out)
+    cache = chunk_cache(args, out)
+    duration = args.duration or scenario.simulation.duration
+    res = run_in_parts(args, lambda part: run_applicability(
+        sets, scenario, table3_layout(), duration=duration, max_batch=args.max_batch,
+        cache_dir=cache, progress=progress_bar(args, "table 3"), part=part))
+    if res is None:
+        return 0
+    summary = write_applicability_outputs(res, scenario, out, stem="table3")
+    for label, n in summary["n_passed"].items():
+        print(f"{label}: {n} of {summary['n_states']} Table 3 cells pass")
+    print(f"wrote {out / 'table3.md'}, {out / 'table3.csv'}")
+    if args.fine:
+        layout = fine_layout(args.fine[0], args.fine[1], args.directions, args.direction_span)
+        n = len(layout) * len(sets)
+        if jax.default_backend() == "cpu":
+            print(f"timing a short probe to estimate the {n}-rollout map on this CPU ...")
+            est = estimate_seconds(scenario, n, duration, args.max_batch)
+            print(f"estimated {duration_words(est)} for {n} rollouts of {duration:g} s "
+                  "(plus compilation); interrupt at any time and run the same command "
+                  "again to resume")
+        fine = run_in_parts(args, lambda part: run_applicability(
+            sets, scenario, layout, duration=duration, max_batch=args.max_batch,
+            cache_dir=cache, progress=progress_bar(args, "map"), part=part))
+        if fine is None:
+            return 0
+        write_applicability_outputs(fine, scenario, out, stem="map")
+        written = plot_maps(fine, out)
+        print("wrote " + ", ".join(str(p) for p in [out / "map.csv", *written]))
+    return 0

@@ -1,0 +1,29 @@
+"""`diffcapture scenario`: the effective scenario as TOML."""
+
+from __future__ import annotations
+
+from diffcapture.cli.common import add_scenario_arguments, scenario_from_args
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "scenario", help="print (or write) the effective scenario as TOML",
+        description="Prints the scenario that the other commands would run (defaults, "
+                    "--scenario file and --set overrides applied) as a TOML file that "
+                    "--scenario reads back.")
+    p.add_argument("--write", metavar="FILE", help="write it to FILE instead of stdout")
+    add_scenario_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from diffcapture.scenario_io import scenario_to_toml
+
+    text = scenario_to_toml(scenario_from_args(args))
+    if args.write:
+        with open(args.write, "w") as fh:
+            fh.write(text)
+        print(f"wrote {args.write}")
+    else:
+        print(text)
+    return 0

@@ -1,0 +1,158 @@
+"""`diffcapture tune`: gradient descent (optax) on Eq. 15 plus requirement penalties,
+from one or many starts, on the nominal target state or a robust set of them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from diffcapture.cli.common import GRID_BEST, add_scenario_arguments, floats, scenario_from_args
+from diffcapture.errors import ScenarioError
+from diffcapture.scenario import require
+from diffcapture.tune_options import GRADIENT_MODES, SCHEDULES, TuneOptions
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "tune", help="tune the gains by gradient descent on Eq. 15 (+ requirement penalties)",
+        description="Tunes the Impedance (and optionally base PD) gains with Adam on the "
+                    "exact Eq. 15 cost plus smooth Section 4.1 penalties, by reverse-mode "
+                    "autodiff through the checkpointed rollout. Runs in float32, or float64 "
+                    "when JAX_ENABLE_X64=1 is set in the environment.")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--start", action="append", default=[], metavar="FILE|table2:ROW|default",
+                   help="a start: a gains TOML file (a tune or grid best.toml), a Table 2 "
+                        "set number, or the scenario's gains (repeatable; default: the "
+                        "grid's runs/grid/best.toml if it exists, else default)")
+    p.add_argument("--starts", type=int, default=None, metavar="N",
+                   help="number of starts: the given ones, filled up with log-normal "
+                        "perturbations of the first (default: as many as --start)")
+    p.add_argument("--spread", type=float, default=0.5,
+                   help="std of the log-gain perturbations of extra starts (default 0.5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--iterations", type=int, default=TuneOptions.iterations)
+    p.add_argument("--lr", type=float, default=TuneOptions.learning_rate,
+                   help="Adam learning rate in log-gain space (default 0.05)")
+    p.add_argument("--schedule", choices=SCHEDULES, default="constant")
+    p.add_argument("--final-lr-fraction", type=float, default=TuneOptions.final_lr_fraction)
+    p.add_argument("--clip", type=float, default=TuneOptions.clip_norm,
+                   help="global gradient-norm clip (default 1)")
+    p.add_argument("--per-arm", action="store_true", help="one impedance set per arm")
+    p.add_argument("--tune-base-pd", action="store_true", help="also tune the base PD gains")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds (default: the scenario's, 60 s)")
+    p.add_argument("--chunk-steps", type=int, default=None,
+                   help="steps per checkpointed chunk (default: the scenario's)")
+    p.add_argument("--penalty-weight", type=float, default=TuneOptions.penalty_weight)
+    p.add_argument("--penalty-margin", type=float, default=TuneOptions.penalty_margin)
+    p.add_argument("--hold-weight", type=float, default=TuneOptions.hold_weight)
+    p.add_argument("--robust", action="store_true",
+                   help="average the objective over a set of target initial conditions")
+    p.add_argument("--robust-speeds", default="2.5,7.5,12.5", metavar="CM_S,...")
+    p.add_argument("--robust-rates", default="0.5,1.5,3", metavar="DEG_S,...")
+    p.add_argument("--robust-directions", default="180", metavar="DEG,...")
+    p.add_argument("--robust-samples", type=int, default=None, metavar="N",
+                   help="instead of the grid, N random initial conditions over the ranges "
+                        "of the speeds, rates and directions given")
+    p.add_argument("--gradient", choices=GRADIENT_MODES, default=TuneOptions.gradient,
+                   help="reverse-mode (checkpointed) or forward-mode autodiff; exact "
+                        "either way, forward is faster on a GPU for these few gains")
+    p.add_argument("--grid-best", metavar="FILE", default=None,
+                   help="the grid's best.toml (default runs/grid/best.toml if it exists): "
+                        "its J under the same objective is drawn as a line on the plot and "
+                        "reported in summary.json")
+    add_scenario_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _robust_ics(args, dtype):
+    from diffcapture.conditions import ic_grid, ic_samples
+
+    speeds, rates, dirs = (floats(args.robust_speeds), floats(args.robust_rates),
+                           floats(args.robust_directions))
+    if args.robust_samples is not None:
+        if not (speeds and rates and dirs):
+            raise ScenarioError("the set of target initial conditions is empty: give at "
+                                "least one speed, one rate and one direction")
+        return ic_samples(args.robust_samples, (min(speeds), max(speeds)),
+                          (min(rates), max(rates)), (min(dirs), max(dirs)), seed=args.seed,
+                          dtype=dtype)
+    return ic_grid(speeds, rates, dirs, dtype=dtype)
+
+
+def run(args) -> int:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from diffcapture.conditions import as_batch, nominal_state
+    from diffcapture.control import stack_gains
+    from diffcapture.gains_io import load_gains
+    from diffcapture.mjcf import build_model
+    from diffcapture.objective import GainSpace
+    from diffcapture.requirements import REQUIREMENTS
+    from diffcapture.reports.tuning import write_tune_outputs
+    from diffcapture.tune import Tuner, parse_start, perturbed_starts
+
+    scenario = scenario_from_args(args)
+    options = TuneOptions(
+        iterations=args.iterations, learning_rate=args.lr, schedule=args.schedule,
+        final_lr_fraction=args.final_lr_fraction, clip_norm=args.clip, per_arm=args.per_arm,
+        tune_base_pd=args.tune_base_pd, penalty_weight=args.penalty_weight,
+        penalty_margin=args.penalty_margin, hold_weight=args.hold_weight,
+        duration=args.duration, chunk_steps=args.chunk_steps, gradient=args.gradient)
+    space = GainSpace(scenario.arms.n_arms, options.per_arm, options.tune_base_pd)
+    grid_best_path = GRID_BEST
+    texts = args.start or ([str(grid_best_path)] if grid_best_path.exists() else ["default"])
+    grid_best = args.grid_best or (str(grid_best_path) if grid_best_path.exists() else None)
+    given = [parse_start(t, scenario) for t in texts]
+    n = args.starts if args.starts is not None else len(given)
+    require(n >= len(given), "--starts", f">= the number of --start values ({len(given)})", n)
+    extra = perturbed_starts(given[0], n - len(given) + 1, space, spread=args.spread,
+                             seed=args.seed) if n > len(given) else None
+    starts = stack_gains(given)
+    if extra is not None:
+        starts = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[1:]]), starts, extra)
+    dtype = jnp.result_type(float)
+    ics = (_robust_ics(args, dtype) if args.robust
+           else as_batch(nominal_state(scenario, dtype), dtype))
+    space.encode(jax.device_get(starts))  # refuses bad starts before any compile
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    bundle = build_model(scenario)
+    tuner = Tuner(bundle, options)
+    n_ics = int(ics.vx.shape[0])
+    duration = scenario.simulation.duration if options.duration is None else options.duration
+    print(f"tuning {len(space.names)} log gains ({', '.join(space.names)}) from "
+          f"{n} start(s) on {n_ics} target initial state(s), {duration:g} s each; "
+          "compiling the gradient...", flush=True)
+
+    def progress(k, m):
+        live = np.isfinite(m["loss"])
+        best = np.min(np.where(live, m["J"], np.inf))
+        print(f"  iteration {k:4d}  best J {best:.6g}  loss {np.nanmin(m['loss']):.6g}  "
+              f"pass fraction {np.max(m['pass_fraction']):.2f}", flush=True)
+
+    result = tuner.run(starts, ics, progress)
+    for msg in result.messages:
+        if msg:
+            print(msg)
+    reference = None
+    if grid_best:
+        ref_gains = stack_gains([load_gains(grid_best, scenario)] * n)
+        m = tuner.evaluate(ref_gains, ics)
+        reference = {"file": grid_best, "J": float(m["J"][0]),
+                     "loss": float(m["loss"][0]), "penalty": float(m["penalty"][0]),
+                     "margins": dict(zip(REQUIREMENTS, map(float, m["margins"][0])))}
+
+    summary = write_tune_outputs(out, result, scenario, starts=texts, n_given=len(given),
+                                 ics=ics, duration=duration, reference=reference)
+    best = summary["best"]
+    if best is None:
+        print("no start reached a finite objective; see summary.json")
+        return 1
+    print(f"best: start {best['start']}, iteration {best['iteration']}: J = {best['J']:.6g} "
+          f"(from {best['initial_J']:.6g}), penalty {best['penalty']:.6g}"
+          + (f"; grid's best J = {reference['J']:.6g}" if reference else ""))
+    print(f"wrote {out}/history.csv, best.toml, summary.json, J_vs_iteration.png")
+    return 0

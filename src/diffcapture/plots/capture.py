@@ -1,0 +1,63 @@
+"""Every figure of one capture (the nominal job's Figs. 5-10 and its animation)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from diffcapture.mjcf import ModelBundle
+from diffcapture.plots.scene import (plot_system_sketch, sketch_instants, system_poses,
+                                     with_initial_pose, write_capture_animation)
+from diffcapture.plots.style import ANIMATION_FILE, FIGURE_NAMES, figure_file
+from diffcapture.plots.timeseries import (plot_base_attitude, plot_base_displacement,
+                                          plot_contact_forces, plot_target_rate,
+                                          plot_target_speed)
+
+
+def write_figures(out: str | Path, bundle: ModelBundle, time: np.ndarray, qpos: np.ndarray,
+                  signals: Mapping[str, np.ndarray], *,
+                  contact_lost_at: Sequence[float] | None = None,
+                  hold_from: float | None = None, case: str = "nominal case",
+                  first_figure: int = 5, animation: bool = True, fps: int = 10) -> list[Path]:
+    """Figs. 5-10 as PNG (and the GIF) in `out`; returns the paths written.
+
+    `time` (T,), `qpos` (T, nq) and `signals` (name -> (T,)) are one environment's log.
+    `first_figure` is the paper's number of the sketch (5 nominal, 11 worst case).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = bundle.scenario
+    t0, q0 = with_initial_pose(time, qpos)
+    poses = system_poses(bundle, t0, q0)
+    lay = bundle.layout
+    base_angle = np.asarray(qpos)[:, lay.base_dofs[2]]
+    n = first_figure
+    figures = {
+        "sketch": plot_system_sketch(bundle, poses, sketch_instants(float(t0[-1])),
+                                     paper_figure=n, case=case),
+        "contact_force": plot_contact_forces(time, signals, s,
+                                             contact_lost_at=contact_lost_at,
+                                             hold_from=hold_from, paper_figure=n + 1,
+                                             case=case),
+        "base_displacement": plot_base_displacement(time, signals, s, paper_figure=n + 2,
+                                                    case=case),
+        "base_attitude": plot_base_attitude(time, base_angle, s, paper_figure=n + 3,
+                                            case=case),
+        "target_speed": plot_target_speed(time, signals, s, hold_from=hold_from,
+                                          paper_figure=n + 4, case=case),
+        "target_rate": plot_target_rate(time, signals, s, hold_from=hold_from,
+                                        paper_figure=n + 5, case=case),
+    }
+    written = []
+    for offset, name in enumerate(FIGURE_NAMES):
+        fig = figures[name]
+        path = out / figure_file(n + offset, name)
+        fig.savefig(path)
+        written.append(path)
+    if animation:
+        path = out / ANIMATION_FILE
+        write_capture_animation(bundle, poses, time, signals, path, fps=fps)
+        written.append(path)
+    return written

@@ -1,0 +1,74 @@
+"""Applicability maps as heatmaps: the Section 4.1 verdict and the smallest requirement
+margin over the target's initial speed and rate (cf. Table 3)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after the non-interactive backend)
+import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap, TwoSlopeNorm  # noqa: E402
+
+from diffcapture.sweep import ApplicabilityResult, min_margin  # noqa: E402
+
+
+def plot_maps(res: ApplicabilityResult, out: Path) -> list[Path]:
+    """Heatmaps of the verdict and of the smallest requirement margin, one panel per gain
+    set (rows) and velocity direction (columns); margin 0 (the threshold) drawn as a
+    contour."""
+    lay = res.layout
+    passed = res.cube(res.evaluation.passed).astype(float)
+    margin = res.cube(min_margin(res.evaluation))
+    speeds, rates = np.asarray(lay.speeds_cm_s), np.asarray(lay.rates_deg_s)
+    extent = [_edges(rates)[0], _edges(rates)[1], _edges(speeds)[0], _edges(speeds)[1]]
+    paths = []
+    finite = margin[np.isfinite(margin)]
+    lim = max(float(np.max(np.abs(finite))) if finite.size else 1.0, 1e-9)
+    for kind in ("verdict", "margin"):
+        n_g, n_d = len(res.labels), len(lay.directions_deg)
+        fig, axes = plt.subplots(n_g, n_d, figsize=(max(4.2 * n_d + 1, 7.0), 3.6 * n_g + 0.8),
+                                 squeeze=False, constrained_layout=True)
+        for g in range(n_g):
+            for d in range(n_d):
+                ax = axes[g, d]
+                if kind == "verdict":
+                    im = ax.imshow(passed[g, d], origin="lower", aspect="auto", extent=extent,
+                                   cmap=ListedColormap(["#d7301f", "#1a9850"]), vmin=0, vmax=1,
+                                   interpolation="nearest")
+                else:
+                    data = np.where(np.isfinite(margin[g, d]), margin[g, d], -lim)
+                    im = ax.imshow(data, origin="lower", aspect="auto", extent=extent,
+                                   cmap="RdYlGn", norm=TwoSlopeNorm(0.0, -lim, lim),
+                                   interpolation="nearest")
+                    if len(speeds) > 1 and len(rates) > 1:
+                        ax.contour(rates, speeds, data, levels=[0.0], colors="k",
+                                   linewidths=1.0)
+                ax.set_xlabel("target initial rate ω0 (deg/s)")
+                ax.set_ylabel("target initial speed V0 (cm/s)")
+                ax.set_title(f"{res.labels[g]}, direction {lay.directions_deg[d]:g} deg",
+                             fontsize=9)
+            if kind == "verdict":
+                cb = fig.colorbar(im, ax=axes[g, :].tolist(), ticks=[0.25, 0.75])
+                cb.ax.set_yticklabels(["fails", "passes"])
+            else:
+                fig.colorbar(im, ax=axes[g, :].tolist(),
+                             label="smallest requirement margin (0 = threshold)")
+        what = ("Section 4.1 verdict" if kind == "verdict"
+                else "smallest Section 4.1 margin")
+        fig.suptitle(f"Applicability map (cf. Table 3): {what}\n"
+                     f"{res.run.result.duration:g} s manoeuvre", fontsize=10)
+        path = out / f"map_{kind}.png"
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _edges(centres: np.ndarray) -> tuple[float, float]:
+    if len(centres) == 1:
+        return float(centres[0]) - 0.5, float(centres[0]) + 0.5
+    step = (centres[-1] - centres[0]) / (len(centres) - 1)
+    return float(centres[0] - step / 2), float(centres[-1] + step / 2)

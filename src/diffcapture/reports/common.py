@@ -1,0 +1,71 @@
+"""What every report shares: number formatting, atomic text files, CSV, JSON-safe values
+and the device a result came from."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+
+
+def format_value(v: Any) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return "true" if v else "false"
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.10g}"
+    return str(v)
+
+
+def write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, "utf-8")
+    os.replace(tmp, path)
+
+
+def csv_text(rows: list[dict[str, Any]]) -> str:
+    header = list(rows[0])
+    lines = [",".join(header)]
+    for r in rows:
+        lines.append(",".join(csv_cell(format_value(r[h])) for h in header))
+    return "\n".join(lines) + "\n"
+
+
+def csv_cell(s: str) -> str:
+    return f'"{s}"' if ("," in s or '"' in s) else s
+
+
+def device_info(n_devices: int) -> dict[str, Any]:
+    devs = jax.local_devices()
+    return {"backend": jax.default_backend(), "device_kind": devs[0].device_kind,
+            "local_devices": len(devs), "devices_used": n_devices}
+
+
+def json_default(v):
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        return v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return str(v)
+
+
+
+
+def json_safe(x: Any) -> Any:
+    """NaN and inf become null (JSON has neither); numpy scalars and arrays become lists."""
+    if isinstance(x, Mapping):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return json_safe(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer, int)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(x) else None
+    return x

@@ -1,0 +1,203 @@
+"""The files of `diffcapture grid` and `diffcapture range`: grid.csv, grid.md, best.toml
+and summary.json; the Table 3 layout as Markdown and CSV, and its summary."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from diffcapture.conditions import HEAD_ON_DEG
+from diffcapture.control import IMPEDANCE_FIELDS
+from diffcapture.evaluation import Evaluation
+from diffcapture.gains_io import GAIN_COLUMNS, gains_toml_text, tables_from_row
+from diffcapture.reports.common import csv_text, device_info, json_default, write_text
+from diffcapture.requirements import REQUIREMENTS
+from diffcapture.scenario import Scenario
+from diffcapture.scenario_io import scenario_to_dict
+from diffcapture.sweep import ApplicabilityResult, GridResult, min_margin
+
+
+def grid_rows(res: GridResult) -> list[dict[str, Any]]:
+    """One flat row per gain set: gains, each requirement, verdict, Eq. 16 terms, J."""
+    out = []
+    margins = min_margin(res.evaluation)
+    for i, ev_row in enumerate(res.evaluation.rows()):
+        row: dict[str, Any] = {"set": i + 1, **res.grid.row(i), "ratio": res.grid.ratio[i]}
+        row.update(ev_row)
+        row["min_margin"] = float(margins[i])
+        if res.grid.paper_pass is not None:
+            row["paper_symbol"] = res.grid.paper_symbol[i]
+            row["paper_pass"] = res.grid.paper_pass[i]
+            row["paper_interpreted"] = res.grid.interpreted[i]
+            row["agrees_with_paper"] = bool(res.grid.paper_pass[i] == res.evaluation.passed[i])
+        out.append(row)
+    return out
+
+
+_REQ_NUMBER = {name: i + 1 for i, name in enumerate(REQUIREMENTS)}
+
+
+def _failed(ev: Evaluation, i: int) -> str:
+    if ev.diverged[i]:
+        return "diverged"
+    return ",".join(str(_REQ_NUMBER[k]) for k in REQUIREMENTS if not ev.met[k][i])
+
+
+def grid_markdown(res: GridResult, scenario_note: str = "") -> str:
+    """Table 2's layout with our verdict beside the paper's and the agreement count."""
+    g, ev = res.grid, res.evaluation
+    paper = g.paper_pass is not None
+    head = ["m_T", "c_T", "k_T", "m_R", "c_R", "k_R", "m:c:k"]
+    head += ["paper", "ours", "failed", "J"] if paper else ["ours", "failed", "J"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    best = res.best
+    for i in range(len(g)):
+        cells = [f"{g.columns[k][i]:g}" for k in IMPEDANCE_FIELDS] + [g.ratio[i]]
+        if paper:
+            mark = "✓" if g.paper_pass[i] else "✗"
+            cells.append(mark + ("*" if g.interpreted[i] else ""))
+        ours = "✓" if ev.passed[i] else "✗"
+        cells += [f"**{ours}**" if i == best else ours, _failed(ev, i) or "-",
+                  "inf" if not np.isfinite(ev.J[i]) else f"{ev.J[i]:.4g}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    out = [f"# Gain grid ({g.source}, {len(g)} sets)", ""]
+    if scenario_note:
+        out += [scenario_note, ""]
+    out += lines + [""]
+    out.append("failed: numbers of the Section 4.1 requirements not met (1 contact force, "
+               "2 distance, 3 base motion, 4 target motion, 5 hold). Bold: the best set "
+               "(smallest Eq. 15 J among those that pass).")
+    agree = res.agreement()
+    if agree is not None:
+        out.append("")
+        out.append("paper: Table 2's Result; * marks a cell whose symbol was lost or garbled "
+                   "in the paper's extraction and is read as a pass.")
+        out.append("")
+        out.append(f"Agreement with the paper: {agree['agree']} of {agree['of']} sets "
+                   f"({agree['agree_printed']} of the {agree['of_printed']} with a printed "
+                   "symbol).")
+    n_div = int(ev.diverged.sum())
+    out.append("")
+    out.append(f"Passed: {int(ev.passed.sum())} of {len(g)}; diverged: {n_div}.")
+    return "\n".join(out) + "\n"
+
+
+def write_grid_outputs(res: GridResult, scenario: Scenario, out_dir: str | Path) -> dict:
+    """grid.csv, grid.md, best.toml (if any set passes) and summary.json in out_dir."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / "grid.csv", csv_text(grid_rows(res)))
+    write_text(out / "grid.md", grid_markdown(res))
+    best = res.best
+    best_path = out / "best.toml"
+    if best is not None:
+        row = res.grid.row(best)
+        write_text(best_path, gains_toml_text(
+            tables_from_row(row), f"Best gain set of `diffcapture grid` ({res.grid.source}, set {best + 1}): "
+                 f"smallest Eq. 15 J = {res.evaluation.J[best]:.6g} among the "
+                 f"{int(res.evaluation.passed.sum())} sets that met every requirement."))
+    elif best_path.exists():
+        best_path.unlink()  # a stale best from another grid would mislead `range`
+    ev = res.evaluation
+    steps = int(round(res.run.result.duration / scenario.simulation.dt))
+    computed = len(res.run.computed_chunks)
+    summary = {
+        "source": res.grid.source,
+        "n_sets": len(res.grid),
+        "duration_s": res.run.result.duration,
+        "n_passed": int(ev.passed.sum()),
+        "n_diverged": int(ev.diverged.sum()),
+        "best": None if best is None else {"set": best + 1, "J": float(ev.J[best]),
+                                           "gains": res.grid.row(best)},
+        "agreement": res.agreement(),
+        "key": res.run.key,
+        "chunks": {"n": res.run.layout.n_chunks, "size": res.run.layout.size,
+                   "computed": computed, "wall_s": res.run.chunk_wall_s},
+        "wall_s": res.wall_s,
+        "env_steps": len(res.grid) * steps,
+        "device": device_info(res.run.n_devices),
+        "scenario": scenario_to_dict(scenario),
+    }
+    write_text(out / "summary.json", json.dumps(summary, indent=1, default=json_default))
+    return summary
+
+
+def applicability_rows(res: ApplicabilityResult) -> list[dict[str, Any]]:
+    d, s, r = res.layout.states()
+    m = len(d)
+    margins = min_margin(res.evaluation)
+    out = []
+    for i, ev_row in enumerate(res.evaluation.rows()):
+        g = i // m
+        j = i % m
+        row: dict[str, Any] = {"gains": res.labels[g], "direction_deg": float(d[j]),
+                               "speed_cm_s": float(s[j]), "rate_deg_s": float(r[j])}
+        row.update(ev_row)
+        row["min_margin"] = float(margins[i])
+        out.append(row)
+    return out
+
+
+def table3_markdown(res: ApplicabilityResult) -> str:
+    """Table 3's layout per gain set and direction: rows V0, columns omega0, ✓ / ✗ with the
+    numbers of the failed requirements."""
+    lay = res.layout
+    passed = res.cube(res.evaluation.passed)
+    idx = np.arange(len(res.evaluation.passed)).reshape(passed.shape)
+    out = ["# Applicability range (Table 3 layout)", ""]
+    for g, label in enumerate(res.labels):
+        gains = res.gain_sets[g]
+        out.append(f"## Gains: {label}")
+        out.append("")
+        out.append(", ".join(f"{k} = {gains[k]:g}" for k in GAIN_COLUMNS))
+        out.append("")
+        for di, direction in enumerate(lay.directions_deg):
+            if len(lay.directions_deg) > 1 or direction != HEAD_ON_DEG:
+                out += [f"Velocity direction {direction:g} deg (180 = head-on).", ""]
+            out.append("| V0 (cm/s) \\ ω0 (deg/s) | "
+                       + " | ".join(f"{v:g}" for v in lay.rates_deg_s) + " |")
+            out.append("|---|" + "---|" * len(lay.rates_deg_s))
+            for si, speed in enumerate(lay.speeds_cm_s):
+                cells = []
+                for ri in range(len(lay.rates_deg_s)):
+                    i = idx[g, di, si, ri]
+                    cells.append("✓" if passed[g, di, si, ri]
+                                 else f"✗ {_failed(res.evaluation, i)}".rstrip())
+                out.append(f"| {speed:g} | " + " | ".join(cells) + " |")
+            n_ok = int(passed[g, di].sum())
+            out += ["", f"{n_ok} of {passed[g, di].size} initial states pass.", ""]
+    out.append("✗ n,m: the numbers of the Section 4.1 requirements not met (1 contact "
+               "force, 2 distance, 3 base motion, 4 target motion, 5 hold).")
+    return "\n".join(out) + "\n"
+
+
+def write_applicability_outputs(res: ApplicabilityResult, scenario: Scenario,
+                                out_dir: str | Path, stem: str = "table3") -> dict:
+    """<stem>.csv (one row per gain set and initial state), <stem>.md, summary json."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / f"{stem}.csv", csv_text(applicability_rows(res)))
+    write_text(out / f"{stem}.md", table3_markdown(res))
+    steps = int(round(res.run.result.duration / scenario.simulation.dt))
+    passed = res.cube(res.evaluation.passed)
+    summary = {
+        "layout": {"speeds_cm_s": res.layout.speeds_cm_s, "rates_deg_s": res.layout.rates_deg_s,
+                   "directions_deg": res.layout.directions_deg},
+        "gain_sets": dict(zip(res.labels, res.gain_sets)),
+        "n_passed": {l: int(passed[g].sum()) for g, l in enumerate(res.labels)},
+        "n_states": len(res.layout),
+        "n_diverged": int(res.evaluation.diverged.sum()),
+        "duration_s": res.run.result.duration,
+        "key": res.run.key,
+        "chunks": {"n": res.run.layout.n_chunks, "size": res.run.layout.size,
+                   "computed": len(res.run.computed_chunks), "wall_s": res.run.chunk_wall_s},
+        "wall_s": res.wall_s,
+        "env_steps": len(res.evaluation.passed) * steps,
+        "device": device_info(res.run.n_devices),
+    }
+    write_text(out / f"{stem}_summary.json",
+                json.dumps(summary, indent=1, default=json_default))
+    return summary

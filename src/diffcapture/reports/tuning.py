@@ -1,0 +1,80 @@
+"""The files of `diffcapture tune`: history.csv, J_vs_iteration.png, summary.json and
+best.toml."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffcapture.conditions import TargetInitialState
+from diffcapture.gains_io import gains_toml_text, tables_from_gains
+from diffcapture.plots.tuning import plot_history
+from diffcapture.scenario import Scenario
+from diffcapture.scenario_io import scenario_to_dict
+from diffcapture.tune import TuneResult
+
+
+def write_history_csv(result: TuneResult, path: str | Path) -> None:
+    """One row per (iteration, start) that was evaluated (`TuneResult.rows`)."""
+    rows = result.rows()
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["iteration"])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def write_tune_outputs(out: Path, result: TuneResult, scenario: Scenario, *,
+                       starts: list[str], n_given: int, ics: TargetInitialState,
+                       duration: float, reference: dict | None) -> dict:
+    """Writes the tuning run's files into `out` and returns summary.json's content
+    (`best` is None, and no best.toml is written, when no start reached a finite
+    objective)."""
+    options, space = result.options, result.space
+    n = result.n_starts
+    n_ics = int(ics.vx.shape[0])
+    dtype = ics.vx.dtype
+    write_history_csv(result, out / "history.csv")
+    plot_history(result, out / "J_vs_iteration.png",
+                 reference["J"] if reference else None)
+    i = result.best_start
+    summary = {
+        "options": asdict(options), "tuned_parameters": list(space.names),
+        "starts": list(starts) + [f"perturbation {j} of the first start"
+                                  for j in range(1, n - n_given + 1)],
+        "n_target_initial_states": n_ics,
+        "target_initial_states": {k: np.asarray(getattr(ics, k)).tolist()
+                                  for k in ("vx", "vy", "rate")},
+        "duration_s": duration, "device": jax.devices()[0].device_kind,
+        "dtype": jnp.dtype(dtype).name,
+        "compile_s": result.compile_s,
+        "seconds_per_iteration": float(np.median(result.iteration_s)),
+        "per_start": [{"best_iteration": int(result.best_iteration[j]),
+                       "stopped": result.messages[j],
+                       **({} if result.best_iteration[j] < 0 else
+                          {"best": result.metrics_at(j, int(result.best_iteration[j]))})}
+                      for j in range(n)],
+        "grid_best": reference, "scenario": scenario_to_dict(scenario),
+    }
+    if i < 0:
+        summary["best"] = None
+        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        return summary
+    best = result.metrics_at(i, int(result.best_iteration[i]))
+    first = result.metrics_at(i, 0)
+    summary["best"] = best
+    summary["best"]["initial_J"] = first["J"]
+    summary["best"]["initial_loss"] = first["loss"]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    comment = (f"Gains tuned by `diffcapture tune` (start {i}, iteration {best['iteration']}).\n"
+               f"J = {best['J']:.6g} (from {first['J']:.6g}), penalty = {best['penalty']:.6g}, "
+               f"over {n_ics} target initial state(s), {duration:g} s.\n"
+               "Load with --scenario (shared gains) or as a gains file.")
+    (out / "best.toml").write_text(gains_toml_text(tables_from_gains(result.best_gains()),
+                                                    comment))
+    return summary

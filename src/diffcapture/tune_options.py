@@ -1,0 +1,78 @@
+"""How a tuning run searches: the options of `diffcapture tune`. Free of JAX, so that the
+command line can show their defaults without importing it."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from diffcapture.scenario import require
+
+SCHEDULES = ("constant", "cosine", "exponential")
+GRADIENT_MODES = ("reverse", "forward")
+
+
+@dataclass(frozen=True)
+class TuneOptions:
+    """How the gains are tuned.
+
+    - `iterations`: gradient evaluations per start (each is one forward and one backward
+      rollout); the best evaluated iterate of each start is kept.
+    - `learning_rate`: Adam's step in log-gain space; 0.05 changes a gain by about 5 %
+      a step, small enough to stay in the basin the start lies in.
+    - `schedule`: "constant", "cosine" (decays to `final_lr_fraction` of the rate over the
+      iterations) or "exponential" (the same end point, geometric).
+    - `clip_norm`: global-norm clipping of the log-space gradient before Adam, so that one
+      huge gradient (an impact that just appears or vanishes) cannot swamp Adam's moment
+      estimates.
+    - `per_arm`: one impedance set per arm instead of one shared by both.
+    - `tune_base_pd`: also tune K_pT, K_pR, K_dT, K_dR (Eq. 8).
+    - `penalty_weight` w, `penalty_margin` delta, `hold_weight` w_hold: the requirement
+      penalty of the module docstring. w = 100 makes a 10 % violation cost as much as one
+      unit of J's largest weighted terms.
+    - `duration`: simulated seconds (None: the scenario's 60 s); `chunk_steps`: steps per
+      checkpointed chunk (None: the scenario's); `checkpoint`: checkpoint the chunks.
+    - `gradient`: "reverse" (reverse-mode autodiff through the checkpointed rollout) or
+      "forward" (forward mode, one tangent per tuned gain pushed through the same
+      rollout at once). Both are exact and agree to rounding. Forward mode keeps no tape
+      at all and, with 6-10 gains on a GPU that is latency-bound at batch 1, costs a
+      small multiple of one forward rollout; reverse mode's cost does not grow with the
+      number of gains.
+    """
+
+    iterations: int = 40
+    learning_rate: float = 0.05
+    schedule: str = "constant"
+    final_lr_fraction: float = 0.1
+    clip_norm: float = 1.0
+    per_arm: bool = False
+    tune_base_pd: bool = False
+    penalty_weight: float = 100.0
+    penalty_margin: float = 0.05
+    hold_weight: float = 1.0
+    duration: float | None = None
+    chunk_steps: int | None = None
+    checkpoint: bool = True
+    gradient: str = "reverse"
+
+    def __post_init__(self):
+        require(isinstance(self.iterations, int) and self.iterations >= 1, "iterations",
+                 "an integer >= 1", self.iterations)
+        require(math.isfinite(self.learning_rate) and self.learning_rate > 0,
+                 "learning_rate", "a finite number > 0", self.learning_rate)
+        require(self.schedule in SCHEDULES, "schedule", " or ".join(SCHEDULES), self.schedule)
+        require(0 < self.final_lr_fraction <= 1, "final_lr_fraction", "(0, 1]",
+                 self.final_lr_fraction)
+        require(math.isfinite(self.clip_norm) and self.clip_norm > 0, "clip_norm",
+                 "a finite number > 0", self.clip_norm)
+        for name in ("penalty_weight", "penalty_margin", "hold_weight"):
+            v = getattr(self, name)
+            require(math.isfinite(v) and v >= 0, name, "a finite number >= 0", v)
+        if self.duration is not None:
+            require(math.isfinite(self.duration) and self.duration > 0, "duration",
+                     "a finite number of seconds > 0", self.duration)
+        if self.chunk_steps is not None:
+            require(isinstance(self.chunk_steps, int) and self.chunk_steps >= 1,
+                     "chunk_steps", "an integer >= 1", self.chunk_steps)
+        require(self.gradient in GRADIENT_MODES, "gradient", " or ".join(GRADIENT_MODES),
+                 self.gradient)
