@@ -21,7 +21,6 @@ jax.config.update("jax_compilation_cache_dir",
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
-import diffcapture  # noqa: E402  (after x64 is on; also silences MJX's import notice)
 from diffcapture.mjcf import build_model  # noqa: E402
 from diffcapture.rollout import simulate  # noqa: E402
 from diffcapture.scenario import Scenario, Target  # noqa: E402

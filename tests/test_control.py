@@ -22,6 +22,7 @@ import pytest
 from mujoco import mjx
 
 from diffcapture import rollout
+from diffcapture.conditions import TargetInitialState
 from diffcapture.control import ImpedanceGains, control_inputs, endpoint_jacobians, \
     impedance_qacc, last_link_endpoint, make_gains
 from diffcapture.mjcf import build_model
@@ -156,7 +157,7 @@ def _closed_loop(bundle):
 
     @jax.jit
     def run(gains):
-        ic = rollout.TargetInitialState(vx=jnp.zeros((), dtype), vy=jnp.zeros((), dtype),
+        ic = TargetInitialState(vx=jnp.zeros((), dtype), vy=jnp.zeros((), dtype),
                                         rate=jnp.zeros((), dtype))
         state = rollout.initial_state(bundle, ic, dtype)
         signs = jnp.where(jnp.arange(lay.arm_dofs.size) % 2 == 0, 1.0, -1.0)

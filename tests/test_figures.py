@@ -1,4 +1,4 @@
-"""Figures of a capture (figures.py): poses from C MuJoCo kinematics, Figs. 5-10 labelled
+"""Figures of a capture (plots.scene, plots.timeseries): poses from C MuJoCo kinematics, Figs. 5-10 labelled
 with units and thresholds, the GIF. Synthetic logs only: no rollout is compiled here."""
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import pytest  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from diffcapture import figures  # noqa: E402
+from diffcapture.plots import scene, timeseries  # noqa: E402
 from diffcapture.mjcf import target_initial_position  # noqa: E402
-from diffcapture.rollout import SIGNALS  # noqa: E402
+from diffcapture.signals import SIGNALS  # noqa: E402
 
 T = 41  # samples of the synthetic log, 0.05 s apart
 
@@ -45,7 +45,7 @@ def log(bundle):
 def test_poses_at_initial_state_match_the_model_layout(bundle, scenario):
     """At Q = 0: base at the origin, arms from their mounts to the endpoints the model
     reports, target where mjcf places it, plates along +x beyond the endpoints."""
-    poses = figures.system_poses(bundle, np.zeros(1), np.zeros((1, bundle.mj_model.nq)))
+    poses = scene.system_poses(bundle, np.zeros(1), np.zeros((1, bundle.mj_model.nq)))
     tol = 1e-12
     np.testing.assert_allclose(poses.base_xy[0], 0.0, atol=tol)
     assert poses.arm_points.shape == (1, scenario.arms.n_arms, scenario.arms.n_links + 1, 2)
@@ -60,7 +60,7 @@ def test_poses_at_initial_state_match_the_model_layout(bundle, scenario):
 def test_poses_follow_the_base_coordinates(bundle, log):
     """Sliding the base by dx moves every arm point by dx; turning it turns the arms."""
     time, qpos, _ = log
-    poses = figures.system_poses(bundle, time, qpos)
+    poses = scene.system_poses(bundle, time, qpos)
     lay = bundle.layout
     dx = qpos[:, lay.base_dofs[0]]
     theta = qpos[:, lay.base_dofs[2]]
@@ -91,9 +91,9 @@ def test_time_histories_have_units_thresholds_and_figure_numbers(bundle, scenari
                                                                  number, ylabel, threshold):
     time, qpos, signals = log
     if name == "base_attitude":
-        fig = figures.plot_base_attitude(time, qpos[:, bundle.layout.base_dofs[2]], scenario)
+        fig = timeseries.plot_base_attitude(time, qpos[:, bundle.layout.base_dofs[2]], scenario)
     else:
-        fig = getattr(figures, f"plot_{name}s" if name == "contact_force" else f"plot_{name}")(
+        fig = getattr(timeseries, f"plot_{name}s" if name == "contact_force" else f"plot_{name}")(
             time, signals, scenario)
     assert isinstance(fig, Figure)
     axes = fig.get_axes()
@@ -109,7 +109,7 @@ def test_time_histories_have_units_thresholds_and_figure_numbers(bundle, scenari
 
 def test_contact_force_figure_marks_contact_loss_and_hold(scenario, log):
     time, _, signals = log
-    fig = figures.plot_contact_forces(time, signals, scenario, contact_lost_at=[1.2, np.nan],
+    fig = timeseries.plot_contact_forces(time, signals, scenario, contact_lost_at=[1.2, np.nan],
                                       hold_from=1.5)
     xs = [tuple(line.get_xdata()) for line in fig.get_axes()[0].get_lines()]
     assert (1.2, 1.2) in xs and (1.5, 1.5) in xs
@@ -118,10 +118,10 @@ def test_contact_force_figure_marks_contact_loss_and_hold(scenario, log):
 
 def test_sketch_draws_each_instant_in_its_own_panel(bundle, log):
     time, qpos, _ = log
-    t0, q0 = figures.with_initial_pose(time, qpos)
+    t0, q0 = scene.with_initial_pose(time, qpos)
     assert t0[0] == 0.0 and np.all(q0[0] == 0.0) and len(t0) == T + 1
-    poses = figures.system_poses(bundle, t0, q0)
-    fig = figures.plot_system_sketch(bundle, poses, [0.0, 1.0, 2.0])
+    poses = scene.system_poses(bundle, t0, q0)
+    fig = scene.plot_system_sketch(bundle, poses, [0.0, 1.0, 2.0])
     visible = [ax for ax in fig.get_axes() if ax.get_visible()]
     assert [ax.get_title() for ax in visible] == ["t = 0.0 s", "t = 1.0 s", "t = 2.0 s"]
     assert "Fig. 5." in fig.get_suptitle()
@@ -134,10 +134,10 @@ def test_sketch_draws_each_instant_in_its_own_panel(bundle, log):
 
 def test_gif_has_the_expected_frames_and_they_move(bundle, log, tmp_path):
     time, qpos, signals = log
-    poses = figures.system_poses(bundle, *figures.with_initial_pose(time, qpos))
+    poses = scene.system_poses(bundle, *scene.with_initial_pose(time, qpos))
     path = tmp_path / "capture.gif"
-    n = figures.write_capture_animation(bundle, poses, time, signals, path, max_frames=10)
-    stride = figures.animation_stride(len(poses), 10)
+    n = scene.write_capture_animation(bundle, poses, time, signals, path, max_frames=10)
+    stride = scene.animation_stride(len(poses), 10)
     assert n == len(range(0, len(poses), stride)) + (0 if (len(poses) - 1) % stride == 0 else 1)
     with Image.open(path) as im:
         assert im.n_frames == n

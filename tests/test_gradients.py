@@ -28,7 +28,9 @@ import pytest
 from conftest import SHORT_CHUNK_STEPS, SHORT_DURATION
 from diffcapture.control import BASE_PD_FIELDS, IMPEDANCE_FIELDS, BasePDGains, Gains, \
     ImpedanceGains
-from diffcapture.rollout import SIGNAL_INDEX, TargetInitialState, simulate
+from diffcapture.conditions import TargetInitialState
+from diffcapture.rollout import simulate
+from diffcapture.signals import SIGNAL_INDEX
 
 GAIN_NAMES = IMPEDANCE_FIELDS + BASE_PD_FIELDS  # the ten gains
 FD_STEP = 1e-6

@@ -1,5 +1,7 @@
-"""The grid-vs-gradient benchmark's own logic: its gain sets, its cost accounting and its
-resumable sections (numpy only; the rollouts it calls are tested elsewhere)."""
+"""The grid-vs-gradient benchmark's own logic: its gain sets, its cost accounting, its
+resumable sections (numpy only), and its forward evaluator: the tuner's objective scored
+from `run_batch`'s chunked, padded, cached rollouts (one short rollout batch; the
+rollouts themselves are tested elsewhere)."""
 
 from __future__ import annotations
 
@@ -57,11 +59,64 @@ def test_random_sets_box_seed_and_fixed_pd():
     np.testing.assert_allclose(fixed[:, 3:6], 10 * fixed[:, :3])
 
 
-@pytest.mark.parametrize("n, largest, expected", [
-    (1, 8192, 1), (35, 8192, 64), (180, 8192, 256), (875, 8192, 1024), (1024, 8192, 1024),
-    (4375, 8192, 5120), (35, 16, 16), (9000, 8192, 8192)])
-def test_bucket(n, largest, expected):
-    assert gvg.bucket(n, largest) == expected
+EVAL_DURATION = 0.3  # s: past first contact, so that the penalty is not trivial
+
+
+@pytest.fixture(scope="module")
+def tuner_objective(bundle):
+    """The tuner's own objective of rows of GAINS at the nominal target state (base PD
+    tuned, so every column of a row is a parameter), vmapped over the rows."""
+    import jax
+    import jax.numpy as jnp
+
+    from diffcapture import GainSpace, TargetInitialState, TuneOptions, make_objective
+
+    options = TuneOptions(duration=EVAL_DURATION, tune_base_pd=True)
+    space = GainSpace(bundle.scenario.arms.n_arms, tune_base_pd=True)
+    f = jax.jit(jax.vmap(make_objective(bundle, space, options), in_axes=(0, 0, None)))
+    ics = jax.tree_util.tree_map(jnp.atleast_1d,
+                                 TargetInitialState.from_scenario(bundle.scenario))
+
+    def objective(gains):
+        loss, aux = f(space.encode(gains), gains, ics)
+        return {"loss": np.asarray(loss), "J": np.asarray(aux["J"]),
+                "passed": np.asarray(aux["pass_fraction"]) >= 1.0}
+
+    return options, objective
+
+
+def test_evaluator_scores_the_tuner_objective_from_run_batch_chunks(bundle, tuner_objective,
+                                                                    tmp_path):
+    import jax
+
+    options, objective = tuner_objective
+    rows = gvg.random_sets(3, 5, None)
+    device = jax.devices()[0]
+    ev = gvg.Evaluator(bundle.scenario, options, 2, device, cache_dir=tmp_path / "chunks")
+    e = ev(rows)
+    # run_batch's layout: two chunks of two, the last padded and the pad dropped.
+    assert e["batch"] == 2 and len(e["loss"]) == len(rows)
+    assert len(list((tmp_path / "chunks").rglob("chunk_*.npz"))) == 2
+    ref = objective(ev.gains(rows))
+    np.testing.assert_allclose(e["loss"], ref["loss"], rtol=1e-9)
+    np.testing.assert_allclose(e["J"], ref["J"], rtol=1e-9)
+    np.testing.assert_array_equal(e["passed"], ref["passed"])
+    assert np.all(e["loss"] > e["J"])  # short of the hold: the penalty counts
+    # Compilation is timed apart, once per chunk size; the run time is the chunks'.
+    assert set(ev.compile_s) == set(ev.batch_s) == {2}
+    assert e["run_s"] >= 2 * ev.batch_s[2] > 0
+
+    # A rerun loads every chunk from the cache: same scores, its time taken from one
+    # chunk run again.
+    again = gvg.Evaluator(bundle.scenario, options, 2, device, cache_dir=tmp_path / "chunks")
+    e2 = again(rows)
+    for k in ("loss", "J", "passed"):
+        np.testing.assert_array_equal(e2[k], e[k])
+    assert e2["run_s"] > 0
+    assert len(list((tmp_path / "chunks").rglob("chunk_*.npz"))) == 2
+
+    # The forward cost at a tuning batch's shape: exactly these rows in one chunk.
+    assert ev.batch_seconds(rows) == ev.batch_s[3] > 0
 
 
 def test_best_passing_prefers_passing_and_ignores_nan():

@@ -25,6 +25,7 @@ import pytest
 from mujoco import mjx
 
 from diffcapture import cli, rollout
+from diffcapture.conditions import TargetInitialState
 from diffcapture.control import make_gains
 from diffcapture.mjcf import build_model
 from diffcapture.scenario import Contact, Scenario
@@ -80,7 +81,7 @@ def trajectories(free_space_bundle):
     dtype = jnp.float64
     template = rollout.make_template(b, dtype)
     gains = make_gains(b.scenario, dtype=dtype)
-    ic = rollout.TargetInitialState.from_scenario(b.scenario, dtype)
+    ic = TargetInitialState.from_scenario(b.scenario, dtype)
 
     @jax.jit
     def run(qvel0, ctrl, qfrc):

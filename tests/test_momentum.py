@@ -32,6 +32,7 @@ import numpy as np
 import pytest
 
 from diffcapture import build_model, rollout
+from diffcapture.conditions import TargetInitialState
 from diffcapture.control import make_gains
 
 IMPACT_DURATION = 1.0  # s; contact starts at about 0.04 s
@@ -48,7 +49,7 @@ def _closed_loop_run(bundle, gains, n_steps: int):
 
     @jax.jit
     def run(gains):
-        ic = rollout.TargetInitialState.from_scenario(bundle.scenario, dtype)
+        ic = TargetInitialState.from_scenario(bundle.scenario, dtype)
 
         def step(state, _):
             state, sig = rollout.physics_step(bundle, template, gains, state, True)
@@ -91,7 +92,7 @@ def impact(free_floating):
     n = int(round(IMPACT_DURATION / scenario.simulation.dt))
     qpos, qvel, plate_forces, ctrl = jax.device_get(_closed_loop_run(bundle, gains, n))
     q0 = np.zeros(bundle.mj_model.nq)
-    ic = rollout.TargetInitialState.from_scenario(scenario)
+    ic = TargetInitialState.from_scenario(scenario)
     v0 = np.zeros(bundle.nv)
     v0[bundle.layout.target_dofs] = [float(ic.vx), float(ic.vy), float(ic.rate)]
     every = 10
@@ -106,7 +107,7 @@ def test_base_thrusters_switch_silences_only_the_base(bundle, free_floating):
     switch is what the conservation test rests on."""
     off = build_model(free_floating)
     gains = make_gains(free_floating, dtype=jnp.float64)
-    ic = rollout.TargetInitialState.from_scenario(free_floating, jnp.float64)
+    ic = TargetInitialState.from_scenario(free_floating, jnp.float64)
     state = rollout.initial_state(bundle, ic, jnp.float64)
     # Away from rest, so that the PD terms and Eq. 13's bias bracket are not zero.
     rng = np.random.default_rng(0)

@@ -15,13 +15,15 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from diffcapture import cli, nominal  # noqa: E402
+from diffcapture import cli, gains_io, signals  # noqa: E402
+from diffcapture.reports import nominal as nominal_files  # noqa: E402
 from diffcapture.control import make_gains  # noqa: E402
 from diffcapture.cost import COST_TERMS  # noqa: E402
-from diffcapture.figures import ANIMATION_FILE, FIGURE_NAMES, figure_file  # noqa: E402
+from diffcapture.plots.style import ANIMATION_FILE, FIGURE_NAMES, figure_file  # noqa: E402
 from diffcapture.requirements import REQUIREMENTS  # noqa: E402
-from diffcapture.rollout import SIGNAL_INDEX, SIGNALS  # noqa: E402
-from diffcapture.scenario import ScenarioError, scenario_to_dict  # noqa: E402
+from diffcapture.signals import SIGNAL_INDEX, SIGNALS  # noqa: E402
+from diffcapture.errors import ScenarioError  # noqa: E402
+from diffcapture.scenario_io import scenario_to_dict  # noqa: E402
 
 DURATION = 2.0
 LOG_EVERY = 25  # steps: 40 samples over 2 s at the default dt = 2 ms
@@ -40,7 +42,7 @@ def _write(tmp_path, text):
 def test_gains_file_with_per_arm_values_and_defaults(tmp_path, scenario):
     path = _write(tmp_path, "[impedance]\nm_T = 20\nc_T = [400.0, 600.0]\n"
                             "[base_pd]\nkp_T = 2.0\n")
-    gains = nominal.load_gains(path, scenario)
+    gains = gains_io.load_gains(path, scenario)
     expected = make_gains(scenario, impedance={"m_T": 20.0, "c_T": [400.0, 600.0]},
                           base_pd={"kp_T": 2.0})
     for part in ("impedance", "base_pd"):
@@ -50,10 +52,10 @@ def test_gains_file_with_per_arm_values_and_defaults(tmp_path, scenario):
 
 
 def test_gains_toml_round_trip(tmp_path, scenario):
-    tables = nominal.default_gain_tables(scenario)
+    tables = gains_io.default_gain_tables(scenario)
     tables["impedance"]["k_R"] = [5.0, 7.5]
-    path = _write(tmp_path, nominal.gains_toml_text(tables, "a comment\non two lines"))
-    assert nominal.read_gain_tables(path, scenario) == tables
+    path = _write(tmp_path, gains_io.gains_toml_text(tables, "a comment\non two lines"))
+    assert gains_io.read_gain_tables(path, scenario) == tables
 
 
 @pytest.mark.parametrize("text, field, allowed", [
@@ -70,7 +72,7 @@ def test_gains_toml_round_trip(tmp_path, scenario):
 def test_gains_file_refuses_out_of_range_values_by_name(tmp_path, scenario, text, field,
                                                         allowed):
     with pytest.raises(ScenarioError, match="out of range") as err:
-        nominal.load_gains(_write(tmp_path, text), scenario)
+        gains_io.load_gains(_write(tmp_path, text), scenario)
     assert field in str(err.value) and allowed in str(err.value)
 
 
@@ -82,17 +84,17 @@ def test_gains_file_refuses_out_of_range_values_by_name(tmp_path, scenario, text
 ])
 def test_gains_file_refuses_malformed_files(tmp_path, scenario, text, message):
     with pytest.raises(ScenarioError, match=message.replace("[", r"\[").replace("]", r"\]")):
-        nominal.load_gains(_write(tmp_path, text), scenario)
+        gains_io.load_gains(_write(tmp_path, text), scenario)
 
 
 def test_gain_overrides_find_their_table():
-    assert nominal.parse_gain_override("m_T=20") == {"impedance": {"m_T": 20}}
-    assert nominal.parse_gain_override("kp_R = 0.5") == {"base_pd": {"kp_R": 0.5}}
-    assert nominal.parse_gain_override("impedance.c_T=[1, 2]") == {
+    assert gains_io.parse_gain_override("m_T=20") == {"impedance": {"m_T": 20}}
+    assert gains_io.parse_gain_override("kp_R = 0.5") == {"base_pd": {"kp_R": 0.5}}
+    assert gains_io.parse_gain_override("impedance.c_T=[1, 2]") == {
         "impedance": {"c_T": [1, 2]}}
     for bad in ("x_T=1", "m_T", "m_T=abc"):
         with pytest.raises(ScenarioError):
-            nominal.parse_gain_override(bad)
+            gains_io.parse_gain_override(bad)
 
 
 def test_cli_refuses_a_bad_gain_before_simulating(tmp_path, capsys):
@@ -112,7 +114,7 @@ def test_accumulators_from_samples_known_answers(scenario):
     sig = np.zeros((20, len(SIGNALS)))
     sig[:, SIGNAL_INDEX["contact_force_arm1"]] = np.where(t <= 1.0 + 1e-9, 5.0, 0.0)
     sig[:, SIGNAL_INDEX["target_speed"]] = 0.01 / t
-    acc = nominal.accumulators_from_samples(sig, t, 0.1, scenario,
+    acc = signals.accumulators_from_samples(sig, t, 0.1, scenario,
                                             {"gap_arm1": 0.002, "target_speed": 0.05})
     k_f, k_v = SIGNAL_INDEX["contact_force_arm1"], SIGNAL_INDEX["target_speed"]
     assert acc["peak"].shape == (1, len(SIGNALS))
@@ -143,15 +145,15 @@ def run(tmp_path_factory):
         rc = cli.main(["nominal", "--out", str(out), "--duration", str(DURATION),
                        "--set", f"simulation.log_every={LOG_EVERY}"])
     assert rc == 0
-    summary = json.loads((out / nominal.SUMMARY_FILE).read_text())
+    summary = json.loads((out / nominal_files.SUMMARY_FILE).read_text())
     return out, summary, stdout.getvalue()
 
 
 def test_run_writes_every_file(run):
     out, _, _ = run
     names = [figure_file(5 + i, name) for i, name in enumerate(FIGURE_NAMES)]
-    names += [ANIMATION_FILE, nominal.SUMMARY_FILE, nominal.TRAJECTORY_FILE,
-              nominal.GAINS_FILE]
+    names += [ANIMATION_FILE, nominal_files.SUMMARY_FILE, nominal_files.TRAJECTORY_FILE,
+              nominal_files.GAINS_FILE]
     for name in names:
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
 
@@ -189,7 +191,7 @@ def test_summary_records_verdicts_costs_scenario_and_run(run, scenario):
     assert summary["diverged"] is False and summary["duration_s"] == DURATION
     assert summary["device"]["platform"] == "cpu"
     assert summary["steps"] == round(DURATION / scenario.simulation.dt)
-    assert summary["gains"] == nominal.default_gain_tables(scenario)
+    assert summary["gains"] == gains_io.default_gain_tables(scenario)
     expected = scenario_to_dict(scenario)
     expected["simulation"].update(duration=DURATION, log_every=LOG_EVERY)
     assert summary["scenario"] == json.loads(json.dumps(expected))
@@ -197,7 +199,7 @@ def test_summary_records_verdicts_costs_scenario_and_run(run, scenario):
 
 
 def test_trajectory_holds_every_signal_sampled_to_the_end(run, scenario, bundle):
-    z = np.load(run[0] / nominal.TRAJECTORY_FILE)
+    z = np.load(run[0] / nominal_files.TRAJECTORY_FILE)
     n = round(DURATION / (LOG_EVERY * scenario.simulation.dt))
     for name in SIGNALS:
         assert z[name].shape == (n,), name
@@ -216,8 +218,8 @@ def test_trajectory_holds_every_signal_sampled_to_the_end(run, scenario, bundle)
 def test_verdicts_recomputed_from_trajectory_agree_with_summary(run, scenario):
     out, summary, _ = run
     s = nominal_scenario(scenario)
-    ev = nominal.verdicts_from_trajectory(out / nominal.TRAJECTORY_FILE, s)
-    z = np.load(out / nominal.TRAJECTORY_FILE)
+    ev = nominal_files.verdicts_from_trajectory(out / nominal_files.TRAJECTORY_FILE, s)
+    z = np.load(out / nominal_files.TRAJECTORY_FILE)
     r = s.requirements
     interval = LOG_EVERY * s.simulation.dt
     for name in REQUIREMENTS:

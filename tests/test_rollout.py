@@ -18,7 +18,8 @@ import pytest
 
 from conftest import SHORT_DURATION
 from diffcapture.control import make_gains, stack_gains
-from diffcapture.rollout import Rollout, TargetInitialState
+from diffcapture.conditions import TargetInitialState
+from diffcapture.rollout import Rollout
 
 ROUNDING_RTOL = 1e-9
 ACC_FIELDS = ("peak", "integral", "last_exceed", "excess", "final", "first_contact",

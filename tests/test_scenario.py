@@ -19,7 +19,9 @@ import pytest
 
 from diffcapture import cli
 from diffcapture.mjcf import build_model
-from diffcapture.scenario import Scenario, ScenarioError, load_scenario, parse_override, \
+from diffcapture.errors import ScenarioError
+from diffcapture.scenario import Scenario
+from diffcapture.scenario_io import load_scenario, parse_override, \
     scenario_from_dict
 
 DERIVED_RTOL = 1e-12  # identities such as m a^2 / 6 = I, exact up to rounding

@@ -1,4 +1,5 @@
-"""Grid search and applicability maps (sweep.py, sweep_cli.py).
+"""Grid search and applicability maps (grids, batch, sweep, reports.sweeps, cli.grid and
+cli.range).
 
 Rollouts here are 0.2 s long (200 steps), so no verdict is expected to pass; the tests
 check the data, the parsing, the chunked resumable execution, sharding and the output
@@ -20,16 +21,18 @@ import numpy as np
 import pytest
 
 from diffcapture import Scenario, cli
+from diffcapture.batch import ChunkLayout, IncompleteSweep, run_batch
+from diffcapture.conditions import (TABLE3_RATES_DEG_S, TABLE3_SPEEDS_CM_S, table3_layout,
+                                    target_states)
+from diffcapture.errors import (EmptyRangeError, InvalidGainError, NegativeGainError,
+                                UnknownColumnError)
 from diffcapture.evaluation import evaluate
-from diffcapture.sweep import (GAIN_COLUMNS, TABLE3_RATES_DEG_S, TABLE3_SPEEDS_CM_S,
-                               ChunkLayout, EmptyRangeError, GainGrid, GridResult,
-                               IncompleteSweep,
-                               InvalidGainError, NegativeGainError, UnknownColumnError,
-                               gains_batch, gains_toml_text, grid_csv_text,
-                               grid_from_csv_text, grid_from_toml_data, load_gains_file,
-                               load_grid, run_applicability, run_batch, run_grid,
-                               table2_grid, table3_layout, write_applicability_outputs,
-                               write_grid_outputs, initial_states)
+from diffcapture.gains_io import (GAIN_COLUMNS, gains_batch, gains_toml_text,
+                                  scenario_with_gains, tables_from_row)
+from diffcapture.grids import (GainGrid, grid_csv_text, grid_from_csv_text,
+                               grid_from_toml_data, load_grid, table2_grid)
+from diffcapture.reports.sweeps import write_applicability_outputs, write_grid_outputs
+from diffcapture.sweep import GridResult, run_applicability, run_grid
 
 DURATION = 0.2  # s
 MAX_BATCH = 2
@@ -223,7 +226,7 @@ def test_best_set_is_the_passing_one_with_smallest_J(scenario, uninterrupted, tm
     best = int(order[1])
     assert relaxed.best == best
     write_grid_outputs(relaxed, scenario, tmp_path)
-    s = load_gains_file(tmp_path / "best.toml", scenario)
+    s = scenario_with_gains(tmp_path / "best.toml", scenario)
     assert s.impedance.m_T == res.grid.row(best)["m_T"]
     assert s.impedance.k_R == res.grid.row(best)["k_R"]
     assert s.base_pd.kd_T == res.grid.row(best)["kd_T"]
@@ -236,7 +239,7 @@ def test_diverged_element_is_marked_and_changes_nothing_else(scenario, uninterru
     res, _ = uninterrupted
     rows = [res.grid.row(0), dict(res.grid.row(1), m_T=1e-9, m_R=1e-9, c_T=0.0, c_R=0.0)]
     gains = gains_batch(rows, scenario.arms.n_arms)
-    ics = initial_states([180.0, 180.0], [5.0, 5.0], [1.0, 1.0])
+    ics = target_states([180.0, 180.0], [5.0, 5.0], [1.0, 1.0])
     run = run_batch(scenario, gains, ics, duration=DURATION, max_batch=MAX_BATCH)
     assert run.result.diverged.tolist() == [False, True]
     ev = evaluate(run.result, scenario)
@@ -270,7 +273,7 @@ def test_table3_layout(scenario, tmp_path):
 
 def test_range_command_with_a_gains_file_and_a_fine_map(scenario, tmp_path, capsys):
     gains = tmp_path / "mine.toml"
-    gains.write_text(gains_toml_text(table2_grid(scenario).row(14)))
+    gains.write_text(gains_toml_text(tables_from_row(table2_grid(scenario).row(14))))
     out = tmp_path / "range"
     rc = cli.main(["range", "--out", str(out), "--gains", str(gains), "--fine", "2", "2",
                    "--directions", "2", "--duration", str(DURATION),
@@ -294,13 +297,12 @@ _SHARDED = textwrap.dedent("""
     jax.config.update("jax_compilation_cache_dir", sys.argv[1])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     import numpy as np
-    from diffcapture import Scenario
-    from diffcapture.sweep import gains_batch, initial_states, run_batch, table2_grid
+    from diffcapture import Scenario, gains_batch, run_batch, table2_grid, target_states
     s = Scenario()
     g = table2_grid(s)
     rows = [g.row(i) for i in (0, 7, 14, 28)]
     gains = gains_batch(rows, 2)
-    ics = initial_states([180.0, 170.0, 190.0, 180.0], [5.0, 2.5, 10.0, 12.5],
+    ics = target_states([180.0, 170.0, 190.0, 180.0], [5.0, 2.5, 10.0, 12.5],
                          [1.0, 0.5, 2.0, 3.0])
     kw = dict(duration=0.02, max_batch=4)
     many = run_batch(s, gains, ics, devices=jax.devices(), **kw)

@@ -22,15 +22,28 @@ import pytest
 from diffcapture import tune as tune_module
 from diffcapture.cli import main as cli_main
 from diffcapture.control import make_gains, stack_gains
-from diffcapture.scenario import ScenarioError, load_scenario
-from diffcapture.rollout import TargetInitialState
-from diffcapture.tune import (GainSpace, TuneOptions, Tuner, _unflatten, gains_to_toml, ic_grid,
-                              ic_samples, load_gains_toml, parse_start, perturbed_starts,
-                              plot_history, table2_gains, write_history_csv)
+from diffcapture.errors import ScenarioError
+from diffcapture.scenario_io import load_scenario
+from diffcapture.conditions import TargetInitialState
+from diffcapture.conditions import ic_grid, ic_samples
+from diffcapture.gains_io import gains_toml_text, load_gains, tables_from_gains
+from diffcapture.grids import table2_gains
+from diffcapture.objective import GainSpace
+from diffcapture.plots.tuning import plot_history
+from diffcapture.reports.tuning import write_history_csv
+from diffcapture.tune import Tuner, _unflatten, parse_start, perturbed_starts
+from diffcapture.tune_options import TuneOptions
 
 # 0.25 s: contact begins at about 0.04 s, so the horizon holds the impact and its first
 # rebound, in checkpointed chunks of 50 steps (the last one partly masked).
 DURATION = 0.25
+# The same float64 rollout compiled twice (checkpointed or not, forward or reverse mode,
+# one or two initial states) may sum in a different order: a rounding difference of
+# eps = 2.2e-16 an operation, carried through 125 steps of stiff contact dynamics whose
+# sensitivity to the state reaches ~1e5-1e6 (the size of the log-gain gradients of this
+# loss relative to the loss), and doubled by the squared hinge of the penalty. 1e-9 is
+# that bound with a margin of a few; the gradient comparisons use the same figure.
+SEPARATE_PROGRAMS_RTOL = 1e-9
 OPTIONS = TuneOptions(iterations=4, learning_rate=0.05, duration=DURATION, chunk_steps=50,
                       tune_base_pd=True)
 # Central differences in log-gain space. Measured at the default gains on this horizon
@@ -102,7 +115,7 @@ def test_loss_is_J_plus_penalty_and_J_is_exact(tuner, at_start):
 def test_checkpointed_and_plain_gradients_agree(bundle, tuner, start, nominal_ic, at_start):
     plain = Tuner(bundle, dataclasses.replace(OPTIONS, checkpoint=False))
     m = plain.evaluate(stack_gains([start, start]), nominal_ic)
-    np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=1e-12)
+    np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=SEPARATE_PROGRAMS_RTOL)
     np.testing.assert_allclose(plain.space.flatten(m["grads"]),
                                tuner.space.flatten(at_start["grads"]), rtol=1e-9, atol=0)
 
@@ -110,7 +123,7 @@ def test_checkpointed_and_plain_gradients_agree(bundle, tuner, start, nominal_ic
 def test_forward_mode_gradient_equals_reverse_mode(bundle, tuner, start, nominal_ic, at_start):
     forward = Tuner(bundle, dataclasses.replace(OPTIONS, gradient="forward"))
     m = forward.evaluate(stack_gains([start, start]), nominal_ic)
-    np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=1e-12)
+    np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=SEPARATE_PROGRAMS_RTOL)
     np.testing.assert_allclose(forward.space.flatten(m["grads"]),
                                tuner.space.flatten(at_start["grads"]), rtol=1e-9, atol=0)
 
@@ -174,8 +187,8 @@ def test_outputs_round_trip(run_result, tmp_path, scenario):
     for col in ("iteration", "J", "e_T", "e_Rt", "penalty", "grad_norm", "m_T", "kd_R"):
         assert col in header
     best = run_result.best_gains()
-    (tmp_path / "best.toml").write_text(gains_to_toml(best, "test"))
-    back = load_gains_toml(tmp_path / "best.toml", scenario)
+    (tmp_path / "best.toml").write_text(gains_toml_text(tables_from_gains(best), "test"))
+    back = load_gains(tmp_path / "best.toml", scenario)
     for a, b in zip(jax.tree_util.tree_leaves(best), jax.tree_util.tree_leaves(back)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15)
     # A shared set is also a scenario file (what `nominal --scenario` reads).
@@ -253,12 +266,12 @@ def test_gains_files_are_checked(tmp_path, scenario):
     path = tmp_path / "g.toml"
     path.write_text("[impedance]\nm_T = -1.0\n")
     with pytest.raises(ScenarioError, match=r"impedance\.m_T"):
-        load_gains_toml(path, scenario)
+        load_gains(path, scenario)
     path.write_text("[impedance]\nmass = 1.0\n")
     with pytest.raises(ScenarioError, match="unknown key impedance.mass"):
-        load_gains_toml(path, scenario)
+        load_gains(path, scenario)
     path.write_text("[impedance]\nk_T = [0.5, 0.7]\n")
-    g = load_gains_toml(path, scenario)
+    g = load_gains(path, scenario)
     np.testing.assert_array_equal(np.asarray(g.impedance.k_T), [0.5, 0.7])
     with pytest.raises(ScenarioError, match="differ between the arms"):
         GainSpace(2).encode(g)
@@ -295,10 +308,11 @@ def test_robust_loss_is_the_mean_over_initial_states(tuner, start):
     both = objective(params, start, ics)
     singles = [objective(params, start, jax.tree_util.tree_map(lambda x: x[jnp.array([i, i])], ics))
                for i in range(2)]
-    np.testing.assert_allclose(both[0], np.mean([float(l) for l, _ in singles]), rtol=1e-12)
+    np.testing.assert_allclose(both[0], np.mean([float(l) for l, _ in singles]),
+                               rtol=SEPARATE_PROGRAMS_RTOL)
     np.testing.assert_allclose(both[1]["margins"],
                                np.minimum(singles[0][1]["margins"], singles[1][1]["margins"]),
-                               rtol=1e-12)
+                               rtol=SEPARATE_PROGRAMS_RTOL)
 
 
 @pytest.mark.slow
@@ -311,7 +325,7 @@ def test_robust_objective_is_the_mean_over_initial_states(bundle, tuner, start):
                               jax.tree_util.tree_map(lambda x: x[i:i + 1], ics))
                for i in range(2)]
     np.testing.assert_allclose(robust["loss"][0], np.mean([m["loss"][0] for m in singles]),
-                               rtol=1e-12)
+                               rtol=SEPARATE_PROGRAMS_RTOL)
     np.testing.assert_allclose(tuner.space.flatten(robust["grads"])[0],
                                np.mean([tuner.space.flatten(m["grads"])[0] for m in singles], 0),
                                rtol=1e-9, atol=1e-12)
