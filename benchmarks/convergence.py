@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 
 def quantities(result, ev) -> dict[str, float]:
@@ -51,9 +50,8 @@ def main() -> None:
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", not args.float32)
-    from diffcapture import Rollout, Scenario, TargetInitialState, build_model, evaluate, make_gains
-    from diffcapture import stack_gains
-    from diffcapture.scenario import parse_override, scenario_from_dict
+    from diffcapture import (Rollout, Scenario, TargetInitialState, build_model, evaluate,
+                             make_gains, parse_override, scenario_from_dict, stack_gains)
 
     base = Scenario()
     for text in args.overrides:

@@ -5,8 +5,8 @@
         --iterations 10 --random-starts 0 --out DIR                            # CPU scale
 
 Objective everywhere: the tuner's (Eq. 15's J plus the Section 4.1 penalties of
-`tune.make_objective`) at the scenario's nominal target state, full duration unless
---duration is given. Two search spaces (--spaces):
+`diffcapture.make_objective`) at the scenario's nominal target state, full duration
+unless --duration is given. Two search spaces (--spaces):
 
 - "impedance": the six Impedance gains that Table 2 varies, base PD fixed at the
   scenario's values. Grids: Table 2, then grids of the same family (m_T log-spaced over
@@ -18,7 +18,7 @@ Objective everywhere: the tuner's (Eq. 15's J plus the Section 4.1 penalties of
   rotational values tied; random search over the impedance box times K_p in 1-200 s^-2
   and K_d in 1-40 s^-1, each of the four drawn on its own.
 
-Gradient search in each space: Adam (`tune.Tuner`, forward or reverse mode) from the
+Gradient search in each space: Adam (`diffcapture.Tuner`, forward or reverse mode) from the
 scenario's default gains and from the worst and the best Table 2 set (by the objective),
 each start reported on its own; from --random-starts random sets of the space's box,
 reported together as one multi-start search; and a hybrid (--refine N) that tunes from the
@@ -42,7 +42,9 @@ the best gradient-tuned set of each space (`sweep.run_applicability`).
 
 Each finished section (a grid, a search space's gradient batch, the robust maps) is saved
 at once under --work; a rerun with the same arguments skips it, so an interrupted run, or
-one spread over several sessions, loses no finished work. The report
+one spread over several sessions, loses no finished work. Forward rollouts run through
+`diffcapture.run_batch`, which saves each finished chunk of a grid or map there too, so an
+interrupted section resumes from its last finished chunk. The report
 (grid_vs_gradient-<device>-<date>[-<tag>].json, .md and .png under --out) is written from
 whatever sections exist.
 """
@@ -116,15 +118,6 @@ def random_sets(n: int, seed: int, base_pd: tuple | None) -> np.ndarray:
     return np.concatenate([imp, kp, kd], -1)
 
 
-def bucket(n: int, largest: int) -> int:
-    """The batch a set of n rows runs in: the next power of two up to 1024, then the next
-    multiple of 1024, at most `largest`; a few compiled shapes then serve every size
-    without padding 35 rows to thousands, or 4375 to 8192."""
-    n = max(n, 1)
-    size = 1 << math.ceil(math.log2(n)) if n <= 1024 else 1024 * math.ceil(n / 1024)
-    return min(largest, size)
-
-
 # ---------------------------------------------------------------------------------------
 # Accounting (pure, tested)
 
@@ -158,70 +151,90 @@ def first_reaching(curve: np.ndarray, evaluations: np.ndarray, level: float) -> 
 
 
 class Evaluator:
-    """The tuner's objective on rows of GAINS, forward only, one compile per batch size.
+    """The tuner's objective on rows of GAINS, forward only, through `run_batch`.
 
-    The untuned gains come from each row's own `Gains`, so one evaluator scores sets of
-    either search space (the base PD columns are honoured even when they are not tuned).
-    With `pad` (for a GPU, where a batch costs about the same up to thousands of rollouts)
-    rows run in `bucket` sizes, padded; without it (a CPU) in chunks of `largest_batch`
-    and an exact remainder, so that no padded rollout is timed.
+    Every batch runs on one device (the tuner's, for a like-for-like cost) in run_batch's
+    chunks of at most `max_batch` rollouts, the last padded by it; with `cache_dir` each
+    finished chunk is saved there and a rerun loads it, so an interrupted grid loses no
+    rollout. The objective is then scored on the host from the rollouts' accumulators
+    (`score`). The untuned gains come from each row's own `Gains`, so one evaluator scores
+    sets of either search space (the base PD columns are honoured even when they are not
+    tuned). Compilation is kept out of the timings: before the first batch of a chunk
+    size, `estimate_seconds` compiles that size's rollout (its probe's wall time is what
+    compile_s records), so run_batch's chunk times are run time alone.
     """
 
-    def __init__(self, tuner, scenario, ics, largest_batch: int, pad: bool):
-        import jax
-
-        self.tuner, self.ics, self.largest, self.pad = tuner, ics, largest_batch, pad
-        self.n_arms = scenario.arms.n_arms
-        self._f = jax.jit(jax.vmap(tuner.objective, in_axes=(0, 0, None)))
-        self._compiled: dict[int, object] = {}
+    def __init__(self, scenario, options, max_batch: int, device, cache_dir=None):
+        self.scenario, self.options = scenario, options
+        self.duration = float(scenario.simulation.duration if options.duration is None
+                              else options.duration)
+        self.max_batch, self.devices, self.cache_dir = max_batch, (device,), cache_dir
         self.compile_s: dict[int, float] = {}
         self.batch_s: dict[int, float] = {}
 
     def gains(self, rows: np.ndarray):
-        """The Gains batch (numpy, the tuner's dtype) of rows of GAINS."""
-        from diffcapture.sweep import gains_batch
+        """The Gains batch (numpy) of rows of GAINS."""
+        from diffcapture import gains_batch
 
-        batch = gains_batch([dict(zip(GAINS, map(float, r))) for r in rows], self.n_arms)
-        return _as_dtype(batch, self.tuner.dtype)
+        return gains_batch([dict(zip(GAINS, map(float, r))) for r in rows],
+                           self.scenario.arms.n_arms)
 
-    def __call__(self, rows: np.ndarray, size: int | None = None) -> dict[str, np.ndarray]:
-        """Objective, J and pass flag of every row, in batches of `size` (default: the
-        bucket of len(rows)), and run_s, the wall time of the batches without any
-        compilation; the fastest wall time of each batch size is kept in batch_s."""
-        import jax
+    def _run(self, rows: np.ndarray, max_batch: int, cache_dir):
+        """run_batch of the rows on the nominal target state, compiled beforehand; the
+        fastest chunk time of each chunk size is kept in batch_s."""
+        from diffcapture import ChunkLayout, estimate_seconds, repeated_nominal, run_batch
 
-        size = size or (bucket(len(rows), self.largest) if self.pad else
-                        min(len(rows), self.largest))
-        out = {"loss": [], "J": [], "passed": []}
-        run_s = 0.0
-        for lo in range(0, len(rows), size):
-            chunk = rows[lo:lo + size]
-            if not self.pad:  # the CPU's cost grows with the batch: run the rest exactly
-                size = len(chunk)
-            pad = np.concatenate([chunk, np.repeat(chunk[-1:], size - len(chunk), 0)])
-            gains = self.gains(pad)
-            params = self.tuner.space.encode(gains)
-            if size not in self._compiled:
-                t0 = time.perf_counter()
-                self._compiled[size] = self._f.lower(params, gains, self.ics).compile()
-                self.compile_s[size] = time.perf_counter() - t0
+        size = ChunkLayout.plan(len(rows), max_batch, len(self.devices)).size
+        if size not in self.compile_s:
             t0 = time.perf_counter()
-            loss, aux = jax.block_until_ready(self._compiled[size](params, gains, self.ics))
-            dt = time.perf_counter() - t0
-            run_s += dt
-            self.batch_s[size] = min(dt, self.batch_s.get(size, math.inf))
-            keep = len(chunk)
-            out["loss"].append(np.asarray(loss, float)[:keep])
-            out["J"].append(np.asarray(aux["J"], float)[:keep])
-            out["passed"].append(np.asarray(aux["pass_fraction"])[:keep] >= 1.0)
-        return {**{k: np.concatenate(v) for k, v in out.items()}, "run_s": run_s}
+            estimate_seconds(self.scenario, len(rows), self.duration, max_batch, self.devices,
+                             saturation="smooth")
+            self.compile_s[size] = time.perf_counter() - t0
+        ics = repeated_nominal(self.scenario, len(rows))
+        # The tuner's smooth saturation, so searches and gradient descent score one
+        # objective; the Table 3 verdicts below use the physical clip.
+        run = run_batch(self.scenario, self.gains(rows), ics, duration=self.duration,
+                        max_batch=max_batch, cache_dir=cache_dir, devices=self.devices,
+                        saturation="smooth")
+        for wall in run.chunk_wall_s:
+            self.batch_s[size] = min(wall, self.batch_s.get(size, math.inf))
+        return run
 
+    def score(self, result) -> dict[str, np.ndarray]:
+        """Objective (J + P), J and pass flag of every rollout, as `make_objective`
+        computes them for one start on one target state."""
+        import jax
+        import jax.numpy as jnp
 
-def _as_dtype(tree, dtype):
-    """Every leaf of a numpy PyTree cast to dtype."""
-    import jax
+        from diffcapture import (REQUIREMENTS, cost_eq15, requirement_margins,
+                                 requirement_penalty)
 
-    return jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), tree)
+        acc = result.accumulators_tree()
+        J, _ = cost_eq15(acc, self.scenario, self.duration)
+        margins = requirement_margins(acc, self.scenario, self.duration)
+        m = jnp.stack([margins[r] for r in REQUIREMENTS], -1)
+        penalty = jax.vmap(lambda mi, ei: requirement_penalty(
+            mi, ei, self.duration, self.options))(m, jnp.asarray(acc.excess))
+        return {"loss": np.asarray(J + penalty, float), "J": np.asarray(J, float),
+                "passed": np.asarray(jnp.all(m >= 0, -1))}
+
+    def __call__(self, rows: np.ndarray) -> dict:
+        """The score of every row, the batch's chunk size, and run_s, its wall time
+        without compilation. A batch resumed from cached chunks has its time
+        extrapolated from the chunks computed now (from one chunk run again if all were
+        cached), since each chunk of a batch costs the same."""
+        run = self._run(rows, self.max_batch, self.cache_dir)
+        walls = run.chunk_wall_s or self._run(rows[:run.layout.size], run.layout.size,
+                                              None).chunk_wall_s
+        return {**self.score(run.result), "batch": run.layout.size,
+                "run_s": float(np.mean(walls)) * run.layout.n_chunks}
+
+    def batch_seconds(self, rows: np.ndarray) -> float:
+        """The fastest of two timed forward batches of exactly these rows, uncached: the
+        forward cost at a tuning batch's shape."""
+        for _ in range(2):
+            run = self._run(rows, len(rows), None)
+        return self.batch_s[run.layout.size]
 
 
 class Sections:
@@ -264,11 +277,9 @@ def grid_section(ev: Evaluator, space: str, method: str, rows: np.ndarray) -> di
     """One batched forward evaluation of a grid or random search (wall time without
     compilation, like the gradient's)."""
     e = ev(rows)
-    wall = e["run_s"]
     loss, J, i = best_passing(e["loss"], e["J"], e["passed"])
     return {"space": space, "method": method, "kind": "grid", "evaluations": len(rows),
-            "wall_s": wall, "batch": (bucket(len(rows), ev.largest) if ev.pad else
-                                      min(len(rows), ev.largest)),
+            "wall_s": e["run_s"], "batch": e["batch"],
             "best_objective": loss, "best_J": J, "passes": bool(e["passed"].any()),
             "n_passing": int(e["passed"].sum()),
             "best_gains": dict(zip(GAINS, map(float, rows[i]))) if i >= 0 else None,
@@ -289,10 +300,9 @@ def gradient_section(tuner, ev: Evaluator, ics, space: str,
     res = tuner.run(gains, ics, progress=progress)
     h = res.history
     S, K = len(rows), h["loss"].shape[0]
-    for _ in range(2):  # the fastest of two, like the iterations' median
-        ev(rows, size=S)
+    forward_s = ev.batch_seconds(rows)
     per_iter = float(np.median(res.iteration_s))
-    per_start = per_iter / ev.batch_s[S]
+    per_start = per_iter / forward_s
     passed = h["pass_fraction"] >= 1
     out = []
     for i, name in enumerate(names):
@@ -311,7 +321,7 @@ def gradient_section(tuner, ev: Evaluator, ics, space: str,
     return {"space": space, "kind": "gradient", "gradient": tuner.options.gradient,
             "tuned": list(res.space.names), "starts": out, "iterations": K,
             "batch_starts": S, "compile_s": res.compile_s, "iteration_s": res.iteration_s,
-            "wall_s": float(np.sum(res.iteration_s)), "forward_batch_s_same_shape": ev.batch_s[S],
+            "wall_s": float(np.sum(res.iteration_s)), "forward_batch_s_same_shape": forward_s,
             "rollouts_per_iteration_per_start": per_start}
 
 
@@ -406,7 +416,8 @@ def _args():
                     help="Adam's initial step in log-gain space (cosine schedule)")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--batch", type=int, default=None,
-                    help="largest forward batch (default 64 on CPU, 8192 on GPU)")
+                    help="largest forward batch, run_batch's max_batch (default: its own, "
+                         "64 on CPU, 8192 on GPU)")
     ap.add_argument("--sections", default="grids,gradient,robust",
                     help="which sections to run (comma-separated, of grids, gradient, "
                          "robust); the report uses every section finished so far")
@@ -427,8 +438,9 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from diffcapture import Scenario, TargetInitialState, build_model, sweep
-    from diffcapture.tune import TuneOptions, Tuner
+    from diffcapture import (Scenario, TargetInitialState, TuneOptions, Tuner, build_model,
+                             default_max_batch, run_applicability, table2_grid,
+                             table3_layout)
 
     spaces = [s for s in args.spaces.split(",") if s]
     wanted = {s for s in args.sections.split(",") if s}
@@ -442,7 +454,6 @@ def main() -> None:
     bundle = build_model(scenario)
     dev = jax.devices()[0]
     dtype = str(np.dtype(jnp.result_type(float)))
-    largest = args.batch or (64 if dev.platform == "cpu" else 8192)
     card = dev.device_kind.replace(" ", "-")
     # Grids depend on the device, precision, horizon and seed; the gradient sections and
     # the robust maps that use their results also on the tuning settings.
@@ -455,20 +466,22 @@ def main() -> None:
     grad_sections = Sections(Path(args.work) / f"gradient-{card}-{grad_key}")
     print(f"sections under {grid_sections.folder} and {grad_sections.folder}", flush=True)
 
-    def tuner_for(space):
-        opts = TuneOptions(iterations=args.iterations, learning_rate=args.lr,
+    def options_for(space):
+        return TuneOptions(iterations=args.iterations, learning_rate=args.lr,
                            duration=args.duration, gradient=args.gradient,
                            schedule="cosine", **SPACES[space])
-        return Tuner(bundle, opts)
 
-    tuner6 = tuner_for("impedance")
-    ics = jax.tree_util.tree_map(jnp.atleast_1d,
-                                 TargetInitialState.from_scenario(scenario, tuner6.dtype))
-    ev = Evaluator(tuner6, scenario, ics, largest, pad=dev.platform != "cpu")
+    def tuner_for(space):
+        return Tuner(bundle, options_for(space))
+
+    ics = jax.tree_util.tree_map(jnp.atleast_1d, TargetInitialState.from_scenario(scenario))
+    # The objective's penalty settings are the same in both spaces.
+    ev = Evaluator(scenario, options_for("impedance"), args.batch or default_max_batch(),
+                   dev, cache_dir=grid_sections.folder / "chunks")
 
     default_pd = tuple(getattr(scenario.base_pd, f) for f in BASE_PD)
     default_row = np.array([getattr(scenario.impedance, f) for f in IMPEDANCE] + list(default_pd))
-    table2 = sweep.table2_grid(scenario)
+    table2 = table2_grid(scenario)
     t2 = with_base_pd(np.array([[table2.row(i)[g] for g in IMPEDANCE]
                                 for i in range(len(table2))]), default_pd)
 
@@ -550,8 +563,8 @@ def main() -> None:
                 if tuned:
                     best = min(tuned, key=lambda st: st["best_objective"])
                     sets.append((f"best gradient-tuned set ({space})", best["tuned_gains"]))
-            r = sweep.run_applicability(sets, scenario, sweep.table3_layout(),
-                                        duration=args.duration)
+            r = run_applicability(sets, scenario, table3_layout(), duration=args.duration,
+                                  cache_dir=grad_sections.folder / "chunks")
             frac = r.cube(r.evaluation.passed).reshape(len(sets), -1).mean(1)
             return {"kind": "robust", "layout": "Table 3",
                     "pass_fraction": {n: float(f) for (n, _), f in zip(sets, frac)},

@@ -28,8 +28,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from diffcapture.mjcf import Layout, _layout, scenario_to_mjcf
-from diffcapture.scenario import Scenario
+from diffcapture import Layout, Scenario, build_model
 
 
 @dataclass
@@ -42,10 +41,11 @@ class NumpyModel:
 
 
 def build_numpy_model(s: Scenario) -> NumpyModel:
-    """The same MJCF as `diffcapture.build_model`, compiled for C MuJoCo only (no JAX
-    device arrays, so worker processes never touch an accelerator)."""
-    m = mujoco.MjModel.from_xml_string(scenario_to_mjcf(s))
-    return NumpyModel(scenario=s, model=m, layout=_layout(s, m))
+    """The C MuJoCo model and layout of `diffcapture.build_model(s)`: the very model the
+    JAX rollout runs. Its MJX copy lands on JAX's CPU backend (see `_worker`), so worker
+    processes never touch an accelerator."""
+    bundle = build_model(s)
+    return NumpyModel(scenario=s, model=bundle.mj_model, layout=bundle.layout)
 
 
 # ---------------------------------------------------------------------------------------
@@ -263,8 +263,12 @@ def _scenario(period_steps: int, dt: float | None) -> Scenario:
 
 
 def _worker(args):
+    """One process's loop. JAX is already imported here (by diffcapture), so its platform
+    is set through its config, before `build_model` starts any backend."""
+    import jax
+
     n_steps, period_steps, dt = args
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    jax.config.update("jax_platforms", "cpu")
     return run_loop(build_numpy_model(_scenario(period_steps, dt)), n_steps)
 
 

@@ -38,9 +38,8 @@ def quantities(duration: float, precision: str, chunk_steps: int, dt: float | No
         jax.config.update("jax_default_matmul_precision", precision.split("-")[1])
     import jax.numpy as jnp
     with contextlib.redirect_stdout(io.StringIO()):
-        from diffcapture import Rollout, TargetInitialState, build_model, make_gains
-        from diffcapture.scenario import Scenario, scenario_to_dict
-    from diffcapture.rollout import SIGNAL_INDEX
+        from diffcapture import (SIGNAL_INDEX, Rollout, Scenario, TargetInitialState,
+                                 build_model, make_gains, scenario_to_dict)
 
     dtype = jnp.float64 if precision == "float64" else jnp.float32
     s = Scenario()

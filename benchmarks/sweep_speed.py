@@ -36,14 +36,14 @@ def main() -> None:
     ap.add_argument("--max-batch", type=int, default=None)
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
-    from diffcapture import Scenario
-    from diffcapture import sweep
+    from diffcapture import (Scenario, fine_layout, run_applicability, run_grid,
+                             scenario_gains, table2_grid)
 
     scenario = Scenario()
-    grid = sweep.table2_grid(scenario)
+    grid = table2_grid(scenario)
     res = {}
     first, second, t_first, t_second = timed_twice(
-        lambda: sweep.run_grid(grid, scenario, duration=args.duration, max_batch=args.max_batch))
+        lambda: run_grid(grid, scenario, duration=args.duration, max_batch=args.max_batch))
     steps = second.run.result.duration / scenario.simulation.dt
     res["table2"] = {"sets": len(grid), "run_s": t_second, "first_call_s": t_first,
                      "compile_s_estimate": t_first - t_second,
@@ -52,11 +52,11 @@ def main() -> None:
                      "agreement": second.agreement(),
                      "identical_repeat": bool(np.array_equal(first.evaluation.J, second.evaluation.J))}
     print(json.dumps(res["table2"]), flush=True)
-    layout = sweep.fine_layout(*args.map)
-    best = sweep.scenario_gains(scenario)
+    layout = fine_layout(*args.map)
+    best = scenario_gains(scenario)
     first, second, t_first, t_second = timed_twice(
-        lambda: sweep.run_applicability([("default", best)], scenario, layout,
-                                        duration=args.duration, max_batch=args.max_batch))
+        lambda: run_applicability([("default", best)], scenario, layout,
+                                  duration=args.duration, max_batch=args.max_batch))
     n = len(layout)
     res["map"] = {"shape": list(layout.shape), "elements": n, "run_s": t_second,
                   "first_call_s": t_first, "compile_s_estimate": t_first - t_second,

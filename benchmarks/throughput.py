@@ -140,11 +140,9 @@ def main(argv=None):
     import numpy as np
     with contextlib.redirect_stdout(io.StringIO()):
         from mujoco import mjx
-    from diffcapture import Rollout, TargetInitialState, build_model, make_gains, simulate
-    from diffcapture import contact as contact_law
-    from diffcapture.rollout import initial_state, make_template, physics_step
-    from diffcapture.scenario import Scenario, scenario_to_dict
-    from diffcapture.tune import forward_value_and_grad
+    from diffcapture import (Rollout, Scenario, TargetInitialState, build_model,
+                             forward_value_and_grad, initial_state, make_gains,
+                             make_template, physics_step, scenario_to_dict, simulate)
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = Scenario()

@@ -51,12 +51,9 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    import diffcapture  # noqa: F401  (silences MJX's import notice)
-    from diffcapture.control import make_gains, stack_gains
-    from diffcapture.mjcf import build_model
-    from diffcapture.rollout import TargetInitialState
-    from diffcapture.scenario import Scenario, parse_override, scenario_from_dict
-    from diffcapture.tune import GainSpace, TuneOptions, Tuner
+    from diffcapture import (GainSpace, Scenario, TargetInitialState, TuneOptions, Tuner,
+                             build_model, make_gains, parse_override, scenario_from_dict,
+                             stack_gains)
 
     s = Scenario()
     overrides = list(args.overrides)

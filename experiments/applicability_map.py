@@ -17,10 +17,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from diffcapture.scenario import Scenario
-from diffcapture.sweep import (ProgressBar, estimate_seconds, fine_layout, load_gains_file,
-                               run_applicability, scenario_gains, write_applicability_outputs)
-from diffcapture.sweep_cli import plot_maps
+from diffcapture import (ProgressBar, Scenario, estimate_seconds, fine_layout, load_gains_row,
+                         plot_maps, run_applicability, scenario_gains,
+                         write_applicability_outputs)
 
 
 def main() -> None:
@@ -34,7 +33,7 @@ def main() -> None:
     p.add_argument("--max-batch", type=int, default=None)
     args = p.parse_args()
     base = Scenario()
-    sets = [(Path(g).stem, scenario_gains(load_gains_file(g, base))) for g in args.gains]
+    sets = [(Path(g).stem, load_gains_row(g, base)) for g in args.gains]
     sets = sets or [("scenario", scenario_gains(base))]
     layout = fine_layout(args.n, args.m, args.directions)
     n = len(layout) * len(sets)
@@ -46,7 +45,7 @@ def main() -> None:
                             cache_dir=f"{args.out}/chunks", progress=ProgressBar("map"))
     out = Path(args.out)
     write_applicability_outputs(res, base, out, stem="map")
-    plot_maps(res, base, out)
+    plot_maps(res, out)
     passed = res.cube(res.evaluation.passed)
     for g, label in enumerate(res.labels):
         print(f"{label}: {int(passed[g].sum())} of {passed[g].size} initial states pass")

@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 from diffcapture import (COST_TERMS, REQUIREMENTS, Rollout, Scenario, TargetInitialState,
                          build_model, evaluate, make_gains, scenario_from_dict, stack_gains)

@@ -21,11 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from diffcapture.requirements import REQUIREMENTS
-from diffcapture.scenario import Scenario, parse_override, scenario_from_dict
-from diffcapture.evaluation import evaluate
-from diffcapture.sweep import (gains_batch, initial_states, load_gains_file, min_margin,
-                               run_batch, scenario_gains, table3_layout)
+from diffcapture import (REQUIREMENTS, Scenario, evaluate, gains_batch, min_margin,
+                         parse_override, run_batch, scenario_from_dict, scenario_gains,
+                         scenario_with_gains, table3_layout, target_states)
 
 
 def main() -> None:
@@ -41,7 +39,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     base = Scenario()
     if args.gains:
-        base = load_gains_file(args.gains, base)
+        base = scenario_with_gains(args.gains, base)
     tm = base.target_motion
     # Element 0 is the nominal case, then Table 3's 30 cells: one batch per value.
     d, sp, r = table3_layout().states()
@@ -53,7 +51,7 @@ def main() -> None:
         s = scenario_from_dict(parse_override(f"{args.parameter}={text.strip()}"), base)
         value = float(text)
         gains = gains_batch([scenario_gains(s)] * len(d), s.arms.n_arms)
-        run = run_batch(s, gains, initial_states(d, sp, r), duration=args.duration,
+        run = run_batch(s, gains, target_states(d, sp, r), duration=args.duration,
                         cache_dir=out / "chunks")
         ev = evaluate(run.result, s)
         row = {"value": value, "passed": bool(ev.passed[0]), "J": float(ev.J[0]),

@@ -16,8 +16,8 @@ import argparse
 
 import jax
 
-from diffcapture.scenario import Scenario, parse_override, scenario_from_dict
-from diffcapture.sweep import ProgressBar, run_grid, table2_grid, write_grid_outputs
+from diffcapture import (ProgressBar, Scenario, parse_override, run_grid, scenario_from_dict,
+                         table2_grid, write_grid_outputs)
 
 
 def main() -> None:

@@ -14,10 +14,11 @@ from pathlib import Path
 
 import jax
 
-from diffcapture.scenario import Scenario
-from diffcapture.sweep import (DEFAULT_GRID_DIR, ProgressBar, load_gains_file,
-                               run_applicability, scenario_gains, table3_layout,
-                               write_applicability_outputs)
+from diffcapture import (ProgressBar, Scenario, run_applicability, scenario_gains,
+                         scenario_with_gains, table3_layout, write_applicability_outputs)
+
+# Where `diffcapture grid` writes its best set by default.
+GRID_BEST = Path("runs") / "grid" / "best.toml"
 
 
 def main() -> None:
@@ -30,11 +31,10 @@ def main() -> None:
     if args.float64:
         jax.config.update("jax_enable_x64", True)
     scenario = Scenario()
-    path = args.gains or next((str(q) for q in (Path("runs/table2/best.toml"),
-                                                DEFAULT_GRID_DIR / "best.toml") if q.exists()),
-                              None)
+    path = args.gains or next((str(q) for q in (Path("runs/table2/best.toml"), GRID_BEST)
+                               if q.exists()), None)
     if path:
-        scenario = load_gains_file(path, scenario)
+        scenario = scenario_with_gains(path, scenario)
     label = Path(path).stem if path else "scenario"
     print(f"gains: {path or 'the scenario defaults'}")
     res = run_applicability([(label, scenario_gains(scenario))], scenario, table3_layout(),

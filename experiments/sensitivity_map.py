@@ -25,8 +25,8 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from diffcapture import Scenario, TargetInitialState, build_model, make_gains, stack_gains  # noqa: E402
-from diffcapture.tune import TuneOptions, Tuner, load_gains_toml  # noqa: E402
+from diffcapture import (Scenario, TargetInitialState, TuneOptions, Tuner, build_model,  # noqa: E402
+                         load_gains, make_gains, stack_gains)
 
 GRID_BEST = Path("runs") / "grid" / "best.toml"
 
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     import matplotlib.pyplot as plt
 
     scenario = Scenario()
-    gains = load_gains_toml(GRID_BEST, scenario) if GRID_BEST.exists() else make_gains(scenario)
+    gains = load_gains(GRID_BEST, scenario) if GRID_BEST.exists() else make_gains(scenario)
     label = "grid's best set" if GRID_BEST.exists() else "scenario's gains"
     # No penalty: the gradient is that of J alone.
     options = TuneOptions(iterations=1, duration=args.duration, chunk_steps=args.chunk_steps,

@@ -22,9 +22,9 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from diffcapture import Scenario, TargetInitialState, build_model, stack_gains  # noqa: E402
-from diffcapture.tune import (TuneOptions, Tuner, gains_to_toml, plot_history,  # noqa: E402
-                              table2_gains, write_history_csv)
+from diffcapture import (Scenario, TargetInitialState, TuneOptions, Tuner,  # noqa: E402
+                         build_model, gains_toml_text, plot_history, stack_gains,
+                         table2_gains, tables_from_gains, write_history_csv)
 
 
 def main(argv=None) -> int:
@@ -63,9 +63,9 @@ def main(argv=None) -> int:
                           "best_iteration": b, "stopped": result.messages[j]})
         print(f"set {k:2d}: J {per_start[-1]['initial_J']:.5g} -> {per_start[-1]['best_J']}")
     best = result.metrics_at(i, int(result.best_iteration[i]))
-    (out / "best.toml").write_text(gains_to_toml(
-        result.best_gains(), f"experiments/tune_multistart.py: from Table 2 set {sets[i]}, "
-                             f"J {best['J']:.6g}"))
+    (out / "best.toml").write_text(gains_toml_text(
+        tables_from_gains(result.best_gains()),
+        f"experiments/tune_multistart.py: from Table 2 set {sets[i]}, J {best['J']:.6g}"))
     (out / "summary.json").write_text(json.dumps(
         {"per_start": per_start, "best_start_table2_set": sets[i], "best": best,
          "compile_s": result.compile_s,

@@ -23,9 +23,9 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from diffcapture import Scenario, TargetInitialState, build_model, make_gains, stack_gains  # noqa: E402
-from diffcapture.tune import (TuneOptions, Tuner, gains_to_toml, load_gains_toml,  # noqa: E402
-                              plot_history, write_history_csv)
+from diffcapture import (Scenario, TargetInitialState, TuneOptions, Tuner,  # noqa: E402
+                         build_model, gains_toml_text, load_gains, make_gains, plot_history,
+                         stack_gains, tables_from_gains, write_history_csv)
 
 GRID_BEST = Path("runs") / "grid" / "best.toml"
 
@@ -53,7 +53,7 @@ def main(argv=None) -> int:
         f"|grad| = {m['grad_norm'][0]:.3g}", flush=True))
     reference = None
     if GRID_BEST.exists():
-        reference = float(tuner.evaluate(stack_gains([load_gains_toml(GRID_BEST, scenario)]),
+        reference = float(tuner.evaluate(stack_gains([load_gains(GRID_BEST, scenario)]),
                                          ic)["J"][0])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -61,8 +61,9 @@ def main(argv=None) -> int:
     plot_history(result, out / "J_vs_iteration.png", reference)
     k = int(result.best_iteration[0])
     best = result.metrics_at(0, k)
-    (out / "best.toml").write_text(gains_to_toml(
-        result.best_gains(), f"experiments/tune_nominal.py: J {best['J']:.6g} at iteration {k}"))
+    (out / "best.toml").write_text(gains_toml_text(
+        tables_from_gains(result.best_gains()),
+        f"experiments/tune_nominal.py: J {best['J']:.6g} at iteration {k}"))
     summary = {"initial": result.metrics_at(0, 0), "best": best, "grid_best_J": reference,
                "stopped": result.messages[0], "compile_s": result.compile_s,
                "seconds_per_iteration": float(np.median(result.iteration_s)),

@@ -23,11 +23,10 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from diffcapture import Scenario, build_model, make_gains, stack_gains  # noqa: E402
-from diffcapture.control import BASE_PD_FIELDS, IMPEDANCE_FIELDS  # noqa: E402
-from diffcapture.sweep import run_applicability, table3_layout, write_applicability_outputs  # noqa: E402
-from diffcapture.tune import (TuneOptions, Tuner, gains_to_toml, ic_grid,  # noqa: E402
-                              load_gains_toml, plot_history, write_history_csv)
+from diffcapture import (BASE_PD_FIELDS, IMPEDANCE_FIELDS, Scenario, TuneOptions,  # noqa: E402
+                         Tuner, build_model, gains_toml_text, ic_grid, load_gains, make_gains,
+                         plot_history, run_applicability, stack_gains, table3_layout,
+                         tables_from_gains, write_applicability_outputs, write_history_csv)
 
 GRID_BEST = Path("runs") / "grid" / "best.toml"
 
@@ -54,7 +53,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     scenario = Scenario()
-    grid_best = (load_gains_toml(GRID_BEST, scenario) if GRID_BEST.exists()
+    grid_best = (load_gains(GRID_BEST, scenario) if GRID_BEST.exists()
                  else make_gains(scenario))
     label = "grid best" if GRID_BEST.exists() else "scenario default"
     ics = ic_grid(*[[float(x) for x in a.split(",")]
@@ -75,9 +74,9 @@ def main(argv=None) -> int:
     k = int(result.best_iteration[0])
     best = result.metrics_at(0, k)
     tuned = result.best_gains()
-    (out / "best.toml").write_text(gains_to_toml(
-        tuned, f"experiments/tune_robust.py: mean J {best['J']:.6g} over {ics.vx.shape[0]} "
-               "target initial states"))
+    (out / "best.toml").write_text(gains_toml_text(
+        tables_from_gains(tuned), f"experiments/tune_robust.py: mean J {best['J']:.6g} over "
+                                  f"{ics.vx.shape[0]} target initial states"))
     summary = {"start": label, "initial": result.metrics_at(0, 0), "best": best,
                "stopped": result.messages[0], "compile_s": result.compile_s,
                "seconds_per_iteration": float(np.median(result.iteration_s)),

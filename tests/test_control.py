@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from diffcapture import rollout
+from diffcapture import step as loop
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import ImpedanceGains, control_inputs, endpoint_jacobians, \
     impedance_qacc, last_link_endpoint, make_gains
@@ -47,7 +47,7 @@ def inputs_at(free_space_bundle):
     """jit(vmap): (qpos, qvel) batches -> ControlInputs, from MJX's position and velocity
     stages, as the controller sees them."""
     b = free_space_bundle
-    template = rollout.make_template(b, jnp.float64)
+    template = loop.make_template(b, jnp.float64)
 
     def one(qpos, qvel):
         d = mjx.fwd_velocity(b.mjx_model, mjx.fwd_position(
@@ -115,7 +115,7 @@ def test_jdot_qdot_is_the_jacobian_derivative(free_space_bundle, inputs_at):
     endpoint pose along Q' (a JVP of a JVP of the forward kinematics alone)."""
     b = free_space_bundle
     m = b.mjx_model
-    template = rollout.make_template(b, jnp.float64)
+    template = loop.make_template(b, jnp.float64)
 
     def kin(qpos):
         d = mjx.com_pos(m, mjx.kinematics(m, template.replace(qpos=qpos)))
@@ -152,20 +152,20 @@ def _closed_loop(bundle):
     """A jitted free-space run: every step's (qpos, qvel) from the initial state with the
     arm joints turning at ARM_JOINT_RATE, the controller acting every step."""
     dtype = jnp.float64
-    template = rollout.make_template(bundle, dtype)
+    template = loop.make_template(bundle, dtype)
     lay = bundle.layout
 
     @jax.jit
     def run(gains):
         ic = TargetInitialState(vx=jnp.zeros((), dtype), vy=jnp.zeros((), dtype),
                                         rate=jnp.zeros((), dtype))
-        state = rollout.initial_state(bundle, ic, dtype)
+        state = loop.initial_state(bundle, ic, dtype)
         signs = jnp.where(jnp.arange(lay.arm_dofs.size) % 2 == 0, 1.0, -1.0)
         qvel = state.qvel.at[lay.arm_dofs.reshape(-1)].set(ARM_JOINT_RATE * signs)
         state = state.replace(qvel=qvel)
 
         def step(state, _):
-            new, _ = rollout.physics_step(bundle, template, gains, state, update_control=True)
+            new, _ = loop.physics_step(bundle, template, gains, state, update_control=True)
             return new, (state.qpos, state.qvel, new.diverged)
 
         n_steps = int(round(CLOSED_LOOP_DURATION / bundle.scenario.simulation.dt))

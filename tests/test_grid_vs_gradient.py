@@ -89,8 +89,15 @@ def test_evaluator_scores_the_tuner_objective_from_run_batch_chunks(bundle, tune
                                                                     tmp_path):
     import jax
 
+    from diffcapture import table2_grid
+
     options, objective = tuner_objective
-    rows = gvg.random_sets(3, 5, None)
+    # Table 2's m_T = 10 sets 8, 11 and 14, each with its own (softer) base PD gains: their
+    # commands stay inside every actuator limit over this horizon, where the tuner's
+    # rollout and the sweep's take the same steps.
+    t2 = table2_grid(bundle.scenario)
+    rows = np.array([[t2.row(i)[g] for g in gvg.IMPEDANCE] + [f * v for v in PD]
+                     for i, f in ((7, 0.7), (10, 0.8), (13, 0.9))])
     device = jax.devices()[0]
     ev = gvg.Evaluator(bundle.scenario, options, 2, device, cache_dir=tmp_path / "chunks")
     e = ev(rows)

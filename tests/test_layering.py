@@ -18,8 +18,8 @@ PACKAGE = ROOT / "src" / "diffcapture"
 # Bottom to top. A module may import any module above it in this list, never one below.
 LAYERS = (
     "errors", "pytree", "scenario", "scenario_io", "tune_options",
-    "mjx_compat", "mjcf", "jacobians", "contact", "control",
-    "signals", "conditions", "rollout",
+    "mjx_compat", "mjcf", "jacobians", "physics", "actuation", "contact", "control",
+    "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
     "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal",
     # host side: figures and files

@@ -1,5 +1,5 @@
 """The model: MJX against C MuJoCo on the exported MJCF, and the project's own step
-(rollout.physics_step: position and velocity stages, contact, actuation, acceleration,
+(loop.physics_step: position and velocity stages, contact, actuation, acceleration,
 Euler) against mjx.step.
 
 All in float64 over N_STEPS = 300 steps (0.3 s) from random initial velocities on every
@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from diffcapture import cli, rollout
+from diffcapture import cli
+from diffcapture import step as loop
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import make_gains
 from diffcapture.mjcf import build_model
@@ -73,13 +74,13 @@ def exported_model(free_space_bundle, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def trajectories(free_space_bundle):
-    """One compiled function: mjx.step and rollout.physics_step, N_STEPS each, from the
+    """One compiled function: mjx.step and loop.physics_step, N_STEPS each, from the
     same initial velocities. Returns f(qvel0, ctrl, qfrc) -> dict of numpy trajectories;
     physics_step holds `ctrl` (no controller update) and never sees qfrc."""
     b = free_space_bundle
     mx = b.mjx_model
     dtype = jnp.float64
-    template = rollout.make_template(b, dtype)
+    template = loop.make_template(b, dtype)
     gains = make_gains(b.scenario, dtype=dtype)
     ic = TargetInitialState.from_scenario(b.scenario, dtype)
 
@@ -92,10 +93,10 @@ def trajectories(free_space_bundle):
             return d, (d.qpos, d.qvel)
 
         _, (q_mjx, v_mjx) = jax.lax.scan(mjx_step, d, None, length=N_STEPS)
-        state = rollout.initial_state(b, ic, dtype).replace(qvel=qvel0, ctrl=ctrl)
+        state = loop.initial_state(b, ic, dtype).replace(qvel=qvel0, ctrl=ctrl)
 
         def own_step(state, _):
-            state, sig = rollout.physics_step(b, template, gains, state, update_control=False)
+            state, sig = loop.physics_step(b, template, gains, state, update_control=False)
             return state, (state.qpos, state.qvel, sig, state.diverged)
 
         _, (q_own, v_own, sig, diverged) = jax.lax.scan(own_step, state, None,

@@ -10,7 +10,7 @@ forces, and that nothing else pushes the system. The momentum is computed by C M
 The base actuators must be silent for this: with Eq. 13 even zero base PD gains leave the
 bias bracket in the base's ctrl, and that is an external force. The scenario's
 `controller.base_thrusters = false` (a free-floating base) does that, and the run goes
-through rollout.physics_step, the step every rollout takes.
+through loop.physics_step, the step every rollout takes.
 
 Tolerance: MOMENTUM_DRIFT_PER_DT * dt of the initial momentum (the target's, 136 N s
 and 138 N m s). Semi-implicit Euler with a configuration-dependent mass matrix conserves
@@ -31,7 +31,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from diffcapture import build_model, rollout
+from diffcapture import build_model
+from diffcapture import step as loop
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import make_gains
 
@@ -41,10 +42,10 @@ MIN_TRANSFER = 0.1  # the impact must move at least this fraction of the target'
 
 
 def _closed_loop_run(bundle, gains, n_steps: int):
-    """n_steps of rollout.physics_step from the scenario's initial state, keeping every
+    """n_steps of loop.physics_step from the scenario's initial state, keeping every
     step's qpos, qvel, plate force magnitudes and ctrl."""
     dtype = jnp.float64
-    template = rollout.make_template(bundle, dtype)
+    template = loop.make_template(bundle, dtype)
     n_arms = bundle.scenario.arms.n_arms
 
     @jax.jit
@@ -52,10 +53,10 @@ def _closed_loop_run(bundle, gains, n_steps: int):
         ic = TargetInitialState.from_scenario(bundle.scenario, dtype)
 
         def step(state, _):
-            state, sig = rollout.physics_step(bundle, template, gains, state, True)
+            state, sig = loop.physics_step(bundle, template, gains, state, True)
             return state, (state.qpos, state.qvel, sig[:n_arms], state.ctrl)
 
-        _, out = jax.lax.scan(step, rollout.initial_state(bundle, ic, dtype), None,
+        _, out = jax.lax.scan(step, loop.initial_state(bundle, ic, dtype), None,
                               length=n_steps)
         return out
 
@@ -108,15 +109,15 @@ def test_base_thrusters_switch_silences_only_the_base(bundle, free_floating):
     off = build_model(free_floating)
     gains = make_gains(free_floating, dtype=jnp.float64)
     ic = TargetInitialState.from_scenario(free_floating, jnp.float64)
-    state = rollout.initial_state(bundle, ic, jnp.float64)
+    state = loop.initial_state(bundle, ic, jnp.float64)
     # Away from rest, so that the PD terms and Eq. 13's bias bracket are not zero.
     rng = np.random.default_rng(0)
     base_dofs = bundle.layout.base_dofs
     state = state.replace(qpos=state.qpos.at[base_dofs].add(0.02),
                           qvel=state.qvel + 0.05 * jnp.asarray(rng.standard_normal(bundle.nv)))
-    template = rollout.make_template(bundle, jnp.float64)
-    on_state, _ = rollout.physics_step(bundle, template, gains, state, True)
-    off_state, _ = rollout.physics_step(off, template, gains, state, True)
+    template = loop.make_template(bundle, jnp.float64)
+    on_state, _ = loop.physics_step(bundle, template, gains, state, True)
+    off_state, _ = loop.physics_step(off, template, gains, state, True)
     base, joints = bundle.layout.base_actuators, bundle.layout.joint_actuators.reshape(-1)
     assert np.abs(np.asarray(on_state.ctrl)[base]).max() > 1e-3  # N, N m
     assert np.all(np.asarray(off_state.ctrl)[base] == 0.0)

@@ -25,7 +25,12 @@ _PUBLIC = {
     "ApplicabilityLayout": "conditions", "table3_layout": "conditions",
     "fine_layout": "conditions", "ic_grid": "conditions", "ic_samples": "conditions",
     "Rollout": "rollout", "RolloutResult": "rollout", "simulate": "rollout",
-    "physics_step": "rollout",
+    "physics_step": "step", "SimState": "step",
+    "Physics": "physics", "ContactParams": "physics", "ActuatorParams": "physics",
+    "default_physics": "physics", "stack_physics": "physics",
+    "broadcast_physics": "physics", "replace_physics": "physics",
+    "scenario_with_physics": "physics", "actuator_arrays": "physics",
+    "signal_names": "signals", "actuator_names": "signals",
     "REQUIREMENTS": "requirements", "requirement_margins": "requirements",
     "COST_TERMS": "cost", "cost_eq15": "cost",
     "Evaluation": "evaluation", "evaluate": "evaluation",
@@ -45,6 +50,12 @@ _PUBLIC = {
     "Tuner": "tune", "TuneResult": "tune", "tune_gains": "tune",
     "parse_start": "tune", "perturbed_starts": "tune",
     "run_nominal": "nominal",
+    "repeated_nominal": "conditions",
+    "Layout": "mjcf", "initial_state": "step", "make_template": "step",
+    "requirement_penalty": "objective",
+    "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",
+    "write_history_csv": "reports.tuning",
+    "plot_maps": "plots.maps", "plot_history": "plots.tuning",
 }
 
 __all__ = sorted(_PUBLIC)

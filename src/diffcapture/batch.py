@@ -33,6 +33,7 @@ from diffcapture.control import Gains
 from diffcapture.errors import EmptyRangeError, GridError
 from diffcapture.gains_io import gains_batch, scenario_gains
 from diffcapture.mjcf import build_model
+from diffcapture.physics import Physics
 from diffcapture.rollout import Rollout, RolloutResult
 from diffcapture.scenario import Scenario
 from diffcapture.scenario_io import scenario_to_dict
@@ -41,7 +42,7 @@ from diffcapture.scenario_io import scenario_to_dict
 # batches beyond its cores' vector units, a GPU needs thousands to fill (mjx-facts.md).
 DEFAULT_MAX_BATCH = {"cpu": 64, "gpu": 8192}
 
-_CHUNK_FORMAT = 1  # bump when the chunk file contents change
+_CHUNK_FORMAT = 2  # bump when the chunk file contents change
 
 
 @dataclass(frozen=True)
@@ -81,11 +82,11 @@ def batch_mesh(devices: Sequence[jax.Device] | None = None) -> jax.sharding.Mesh
 
 @functools.lru_cache(maxsize=4)
 def _rollout(scenario: Scenario, duration: float, dtype_name: str,
-             devices: tuple) -> Rollout:
-    """One compiled rollout per (scenario, duration, dtype, devices), shared by sweeps,
-    its batch sharded over the devices."""
+             devices: tuple, saturation: str = "clip") -> Rollout:
+    """One compiled rollout per (scenario, duration, dtype, devices, saturation), shared
+    by sweeps, its batch sharded over the devices."""
     return Rollout(build_model(scenario), duration=duration, dtype=jnp.dtype(dtype_name),
-                   mesh=batch_mesh(devices))
+                   mesh=batch_mesh(devices), saturation=saturation)
 
 
 def _digest(tree) -> str:
@@ -98,7 +99,8 @@ def _digest(tree) -> str:
 
 
 def sweep_key(scenario: Scenario, duration: float, dtype_name: str, gains: Gains,
-              ics: TargetInitialState, layout: ChunkLayout) -> str:
+              ics: TargetInitialState, layout: ChunkLayout,
+              physics: Physics | None = None, saturation: str = "clip") -> str:
     """Hash of everything a sweep's numbers depend on (not of the devices it runs on)."""
     payload = json.dumps({
         "format": _CHUNK_FORMAT,
@@ -107,6 +109,8 @@ def sweep_key(scenario: Scenario, duration: float, dtype_name: str, gains: Gains
         "dtype": dtype_name,
         "gains": _digest(gains),
         "ics": _digest(ics),
+        "physics": None if physics is None else _digest(physics),
+        "saturation": saturation,
         "layout": [layout.n, layout.size, layout.n_chunks],
     }, sort_keys=True, default=str)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
@@ -164,11 +168,15 @@ class IncompleteSweep(RuntimeError):
 
 
 def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
+              physics: Physics | None = None, saturation: str = "clip",
               duration: float | None = None, max_batch: int | None = None,
               cache_dir: str | Path | None = None, progress: Progress | None = None,
               devices: Sequence[jax.Device] | None = None, dtype=None,
               part: tuple[int, int] | None = None) -> BatchRun:
-    """Rolls out every (gains[i], ics[i]) pair (numpy-valued, leading batch axis).
+    """Rolls out every (gains[i], ics[i]) pair (numpy-valued, leading batch axis), each
+    with its own physics[i] when a Physics batch is given (else the scenario's).
+    `saturation`: "clip" (the actuators' physical limit, for verdicts) or "smooth" (the
+    tuner's, so that searches and gradient descent score one objective).
 
     The batch runs in `ChunkLayout.plan(n, max_batch, n_devices)` chunks, each sharded
     over `devices` (default: every local device). With `cache_dir`, each finished chunk is
@@ -186,7 +194,7 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
     n_dev = len(devices)
     n = int(np.asarray(ics.vx).shape[0])
     layout = ChunkLayout.plan(n, max_batch or default_max_batch(), n_dev)
-    key = sweep_key(scenario, duration, dtype_name, gains, ics, layout)
+    key = sweep_key(scenario, duration, dtype_name, gains, ics, layout, physics, saturation)
     chunk_dir = None
     if cache_dir is not None:
         chunk_dir = Path(cache_dir) / key
@@ -216,7 +224,7 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
             continue
         else:
             if rollout is None:
-                rollout = _rollout(scenario, duration, dtype_name, devices)
+                rollout = _rollout(scenario, duration, dtype_name, devices, saturation)
             t0 = time.perf_counter()
             g = _slice_pad(gains, lo, hi, layout.size)
             x = _slice_pad(ics, lo, hi, layout.size)
@@ -224,7 +232,8 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
             if progress is not None:
                 inner = lambda done, total, c=c: progress(c + 0.999 * done / total,  # noqa
                                                           layout.n_chunks)
-            res = rollout(g, x, progress=inner)
+            p = None if physics is None else _slice_pad(physics, lo, hi, layout.size)
+            res = rollout(g, x, progress=inner, physics=p)
             keep = hi - lo
             piece = {f"acc_{k}": v[:keep] for k, v in res.accumulators.items()}
             piece.update({k: getattr(res, k)[:keep] for k in _RESULT_ARRAYS})
@@ -240,8 +249,10 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
                    if not (chunk_dir / f"chunk_{c:05d}.npz").exists()]  # done meanwhile
         if missing:
             raise IncompleteSweep(missing, layout.n_chunks)
-        full = run_batch(scenario, gains, ics, duration=duration, max_batch=max_batch,
-                         cache_dir=cache_dir, devices=devices, dtype=dtype)
+        full = run_batch(scenario, gains, ics, physics=physics, saturation=saturation,
+                         duration=duration,
+                         max_batch=max_batch, cache_dir=cache_dir, devices=devices,
+                         dtype=dtype)
         full.computed_chunks, full.chunk_wall_s = run.computed_chunks, run.chunk_wall_s
         return full
     merged = {k: np.concatenate([p[k] for p in pieces]) for k in pieces[0]}
@@ -297,7 +308,8 @@ def _hms(seconds: float) -> str:
 
 
 def estimate_seconds(scenario: Scenario, n_elements: int, duration: float | None = None,
-                     max_batch: int | None = None, devices=None, dtype=None) -> float:
+                     max_batch: int | None = None, devices=None, dtype=None,
+                     saturation: str = "clip") -> float:
     """Wall time that `run_batch` of `n_elements` rollouts will take here (compilation
     not counted), from one timed time-chunk of the very function the sweep will run, so
     the probe's compilation is not wasted."""
@@ -305,7 +317,7 @@ def estimate_seconds(scenario: Scenario, n_elements: int, duration: float | None
     dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
     devices = tuple(devices) if devices is not None else tuple(jax.local_devices())
     layout = ChunkLayout.plan(n_elements, max_batch or default_max_batch(), len(devices))
-    rollout = _rollout(scenario, duration, dtype_name, devices)
+    rollout = _rollout(scenario, duration, dtype_name, devices, saturation)
     g = gains_batch([scenario_gains(scenario)] * layout.size, scenario.arms.n_arms)
     x = repeated_nominal(scenario, layout.size)
     per_step = rollout.seconds_per_step(g, x)

@@ -19,11 +19,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from diffcapture.mjx_compat import constraint_rows, mjx
 
 from diffcapture.jacobians import point_jacobian
 from diffcapture.mjcf import ModelBundle
-from diffcapture.scenario import Contact
+from diffcapture.mjx_compat import constraint_rows, mjx
 
 
 def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
@@ -66,13 +65,16 @@ def point_box_query(p: jax.Array, center: jax.Array, rot: jax.Array, half: jax.A
     return depth, normal, signed
 
 
-def impact_normal_force(params: Contact, depth: jax.Array, depth_rate: jax.Array) -> jax.Array:
+def impact_normal_force(params, depth: jax.Array, depth_rate: jax.Array) -> jax.Array:
     """F_n = k d^e + c_max * smoothstep(d / d_max) * d', clipped at 0 (no adhesion)."""
-    d = jnp.maximum(depth, 0.0)
+    touching = depth > 0
+    # d = 1 where not touching keeps d^e and its derivatives in the exponent finite
+    # (d^e log d at d = 0 would be NaN); those entries are masked out below.
+    d = jnp.where(touching, depth, 1.0)
     x = jnp.clip(d / params.damping_depth, 0.0, 1.0)
     ramp = x * x * (3.0 - 2.0 * x)
     force = params.stiffness * d**params.exponent + params.damping * ramp * depth_rate
-    return jnp.where(depth > 0, jnp.maximum(force, 0.0), 0.0)
+    return jnp.where(touching, jnp.maximum(force, 0.0), 0.0)
 
 
 def _point_contacts(params, points, point_twist, box, box_twist):
@@ -100,7 +102,9 @@ def _point_contacts(params, points, point_twist, box, box_twist):
 
 
 def _planar_pose(d: mjx.Data, body: int):
-    return d.xipos[body, :2], d.xmat[body, :2, :2]
+    """Centre and orientation of a body's box: its frame's origin (the geometric centre;
+    the centre of mass may sit elsewhere, `target.com_offset`)."""
+    return d.xpos[body, :2], d.xmat[body, :2, :2]
 
 
 def _planar_twist(m, d: mjx.Data, body: int):
@@ -110,14 +114,15 @@ def _planar_twist(m, d: mjx.Data, body: int):
     return jacp[:, :2].T @ d.qvel, jacr[:, 2] @ d.qvel, com[:2]
 
 
-def penalty_contact(bundle: ModelBundle, d: mjx.Data):
-    """Penalty contact between each plate and the target.
+def penalty_contact(bundle: ModelBundle, d: mjx.Data, params=None):
+    """Penalty contact between each plate and the target, with the law's parameters
+    `params` (a scenario.Contact or a physics.ContactParams; default the scenario's).
 
     Returns (xfrc_applied (nbody, 6), plate_forces (n_arms, 2) on each plate in the world
     frame, gaps (n_arms,) the signed plate-target distance, negative in penetration).
     """
     s, lay, m = bundle.scenario, bundle.layout, bundle.mj_model
-    params = s.contact
+    params = s.contact if params is None else params
     t_center, t_rot = _planar_pose(d, lay.target_body)
     t_half = jnp.full((2,), s.target.target_side / 2)
     t_twist = _planar_twist(m, d, lay.target_body)

@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from diffcapture.mjx_compat import mjx
 
 from diffcapture.jacobians import point_jacobian, point_jacobian_dot
 from diffcapture.mjcf import ModelBundle
+from diffcapture.mjx_compat import mjx
+from diffcapture.physics import Plant, scenario_plant
 from diffcapture.pytree import pytree_dataclass
 from diffcapture.scenario import Scenario
 
@@ -110,16 +111,17 @@ class ControlInputs:
     base_angle: jax.Array
 
 
-def last_link_endpoint(bundle: ModelBundle, d: mjx.Data):
+def last_link_endpoint(bundle: ModelBundle, d: mjx.Data, plant: Plant | None = None):
     """X_ll of each arm (n_arms, 3): endpoint x, y and the last link's angle (Eq. 5).
 
     The angle is the base attitude plus the arm's joint angles plus the deployed angle,
     exact for a planar chain and free of any +-pi wrap.
     """
     lay = bundle.layout
+    plant = plant or scenario_plant(bundle)
     xy = d.site_xpos[lay.endpoint_sites, :2]
     angle = (d.qpos[lay.base_dofs[2]] + d.qpos[lay.arm_dofs].sum(-1)
-             + jnp.asarray(lay.deployed_last_link_angle, d.qpos.dtype))
+             + jnp.asarray(plant.last_link_angle, d.qpos.dtype))
     return jnp.concatenate([xy, angle[:, None]], axis=-1)
 
 
@@ -144,20 +146,22 @@ def endpoint_jacobians(bundle: ModelBundle, d: mjx.Data):
     return jnp.stack(Js), jnp.stack(Jdqs)
 
 
-def control_inputs(bundle: ModelBundle, d: mjx.Data) -> ControlInputs:
-    """Reads ControlInputs from MJX data after fwd_position and fwd_velocity.
+def control_inputs(bundle: ModelBundle, d: mjx.Data,
+                   plant: Plant | None = None) -> ControlInputs:
+    """Reads ControlInputs from MJX data after fwd_position and fwd_velocity, for the
+    plant's model and desired pose (default: the scenario's).
 
     A_el: the plate's spring-damper pushes the last link along its own axis with the
     force -qfrc_passive[plate] (= k s + c s'), through the endpoint, so its moment is zero;
     Eq. 5 has -A_el on its right-hand side, so A_el = qfrc_passive[plate] * axis.
     """
     lay = bundle.layout
-    m = bundle.mjx_model
-    H = mjx.full_m(m, d)
+    plant = plant or scenario_plant(bundle)
+    H = mjx.full_m(plant.model, d)
     J, Jdq = endpoint_jacobians(bundle, d)
-    X = last_link_endpoint(bundle, d)
-    X0 = jnp.concatenate([jnp.asarray(lay.endpoint_initial_xy, d.qpos.dtype),
-                          jnp.asarray(lay.deployed_last_link_angle, d.qpos.dtype)[:, None]], -1)
+    X = last_link_endpoint(bundle, d, plant)
+    X0 = jnp.concatenate([jnp.asarray(plant.endpoint_initial_xy, d.qpos.dtype),
+                          jnp.asarray(plant.last_link_angle, d.qpos.dtype)[:, None]], -1)
     axis = d.xmat[lay.last_link_bodies][:, :2, 0]
     spring_push = d.qfrc_passive[lay.plate_dofs]  # generalized force on the plate slide
     A_el = jnp.concatenate([spring_push[:, None] * axis, jnp.zeros_like(spring_push)[:, None]], -1)
@@ -252,7 +256,8 @@ def paper_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.A
     return jnp.concatenate(parts)
 
 
-def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
+def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle,
+                            plant: Plant | None = None) -> jax.Array:
     """Arm torques that make Eq. 5 hold through the full coupled dynamics.
 
     With the base actions of Eq. 13 kept as they are, both arms' torques tau solve
@@ -276,7 +281,8 @@ def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle)
     # Eq. 5 hold step by step (with H alone the residual is 25x larger along x).
     rhs = jnp.concatenate([jnp.eye(nv, dtype=u.H.dtype)[:, arm_dofs],
                            (base_force - bias)[:, None]], axis=1)
-    damping_dt = bundle.scenario.simulation.dt * bundle.mj_model.dof_damping
+    plant = plant or scenario_plant(bundle)
+    damping_dt = bundle.scenario.simulation.dt * plant.dof_damping
     sol = jnp.linalg.solve(u.H + jnp.diag(jnp.asarray(damping_dt, u.H.dtype)), rhs)
     A = J_all @ sol[:, :-1]
     xdd_des = jnp.concatenate([impedance_endpoint_acceleration(gains.impedance, u, k)
@@ -286,12 +292,14 @@ def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle)
     return jnp.concatenate([base_body_frame(u.base_angle, g_base), tau])
 
 
-def controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
+def controls(gains: Gains, u: ControlInputs, bundle: ModelBundle,
+             plant: Plant | None = None) -> jax.Array:
     """ctrl for the configured variant (Controller.variant); the base's entries are zero
-    when the base thrusters are off (Controller.base_thrusters, a free-floating base)."""
+    when the base thrusters are off (Controller.base_thrusters, a free-floating base).
+    These are the commands; the actuators' limits and lag act on them in the step."""
     ctl = bundle.scenario.controller
     if ctl.variant == "reaction_aware":
-        ctrl = reaction_aware_controls(gains, u, bundle)
+        ctrl = reaction_aware_controls(gains, u, bundle, plant)
     else:
         ctrl = paper_controls(gains, u, bundle)
     if not ctl.base_thrusters:

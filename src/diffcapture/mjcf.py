@@ -39,6 +39,9 @@ class Layout:
     plate_dofs: np.ndarray  # (n_arms,)
     target_dofs: np.ndarray  # (3,)
     last_link_bodies: np.ndarray  # (n_arms,)
+    link_bodies: np.ndarray  # (n_arms, n_links), link 1 (mounted on the base) first
+    plate_joints: np.ndarray  # (n_arms,) the plates' slide joints (spring-dampers)
+    target_hinge: int  # the target's hinge joint (at its centre of mass)
     plate_bodies: np.ndarray  # (n_arms,)
     plate_geoms: np.ndarray  # (n_arms,)
     target_body: int
@@ -67,7 +70,9 @@ class ModelBundle:
 
 
 def _f(*values: float) -> str:
-    return " ".join(f"{v:.10g}" for v in values)
+    """Numbers as the shortest text that reads back to the same float64, so a model
+    built from its MJCF has exactly the scenario's values."""
+    return " ".join(repr(float(v)) for v in values)
 
 
 def deployed_geometry(s: Scenario) -> dict[str, np.ndarray]:
@@ -141,6 +146,9 @@ def scenario_to_mjcf(s: Scenario) -> str:
     half_base = s.base.size / 2
     half_target = s.target.target_side / 2
     ib, it = s.base.inertia, s.target.inertia
+    # The target spins about its centre of mass: the hinge sits there, so the slides'
+    # velocities are those of the centre of mass.
+    cx, cy = s.target.com_offset
     mjx_contact = s.contact.law == "mjx"
     flags = "" if mjx_contact else '<flag contact="disable"/>'
     arms = "".join(_arm_xml(s, k) for k in range(s.arms.n_arms))
@@ -185,8 +193,9 @@ def scenario_to_mjcf(s: Scenario) -> str:
     <body name="target" pos="{_f(tx, ty, 0)}">
       <joint name="target_x" type="slide" axis="1 0 0"/>
       <joint name="target_y" type="slide" axis="0 1 0"/>
-      <joint name="target_theta" type="hinge" axis="0 0 1"/>
-      <inertial pos="0 0 0" mass="{_f(s.target.mass)}" diaginertia="{_planar_inertia(it)}"/>
+      <joint name="target_theta" type="hinge" axis="0 0 1" pos="{_f(cx, cy, 0)}"/>
+      <inertial pos="{_f(cx, cy, 0)}" mass="{_f(s.target.mass)}"
+                diaginertia="{_planar_inertia(it)}"/>
       <geom name="target_geom" type="box" size="{_f(half_target, half_target, half_base)}"
             rgba="0.8 0.3 0.3 0.6"/>
     </body>
@@ -209,8 +218,9 @@ def _layout(s: Scenario, m: mujoco.MjModel) -> Layout:
             raise KeyError(name)
         return i
 
-    B, G, S, A = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_GEOM,
-                  mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_ACTUATOR)
+    B, G, S, A, J = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_GEOM,
+                     mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_ACTUATOR,
+                     mujoco.mjtObj.mjOBJ_JOINT)
     arms = range(1, s.arms.n_arms + 1)
     links = range(1, s.arms.n_links + 1)
     data = mujoco.MjData(m)
@@ -222,6 +232,9 @@ def _layout(s: Scenario, m: mujoco.MjModel) -> Layout:
         plate_dofs=np.array([dof(f"arm{k}_plate_slide") for k in arms]),
         target_dofs=np.array([dof("target_x"), dof("target_y"), dof("target_theta")]),
         last_link_bodies=np.array([oid(B, f"arm{k}_link{s.arms.n_links}") for k in arms]),
+        link_bodies=np.array([[oid(B, f"arm{k}_link{j}") for j in links] for k in arms]),
+        plate_joints=np.array([oid(J, f"arm{k}_plate_slide") for k in arms]),
+        target_hinge=oid(J, "target_theta"),
         plate_bodies=np.array([oid(B, f"arm{k}_plate") for k in arms]),
         plate_geoms=np.array([oid(G, f"arm{k}_plate_geom") for k in arms]),
         target_body=oid(B, "target"),

@@ -27,7 +27,8 @@ from diffcapture.mjcf import build_model
 from diffcapture.requirements import REQUIREMENTS
 from diffcapture.rollout import Rollout, RolloutResult
 from diffcapture.scenario import Scenario
-from diffcapture.signals import SIGNAL_INDEX
+from diffcapture.physics import actuator_arrays
+from diffcapture.signals import SIGNAL_INDEX, actuator_names, load_slice
 
 
 def run_nominal(scenario: Scenario, tables: Mapping[str, Mapping[str, Any]], *,
@@ -85,6 +86,7 @@ def requirement_rows(result: RolloutResult, ev: Evaluation, scenario: Scenario,
         "hold": ((f"1 and 4 held {held:.3g} s (from {hold:.3g} s)" if math.isfinite(hold)
                   else "1 and 4 not met at the end"), f">= {r.hold_time:g} s",
                  {"held_s": held}),
+        "actuators": actuator_row(result, scenario, i),
     }
     rows = []
     for name in REQUIREMENTS:
@@ -93,3 +95,34 @@ def requirement_rows(result: RolloutResult, ev: Evaluation, scenario: Scenario,
                      "margin": float(ev.margins[name][i]), "met": bool(ev.met[name][i]),
                      "measured": measured})
     return rows
+
+
+def actuator_peaks(result: RolloutResult, scenario: Scenario, i: int = 0) -> dict[str, dict]:
+    """Per actuator: its limit, the peak of its demanded command (the limit times the
+    peak load; N or N m) and the time it spent saturated (s), for batch element i."""
+    limits, _ = actuator_arrays(scenario)
+    acc = result.accumulators
+    loads = load_slice(scenario)
+    peaks = acc["peak"][i, loads]
+    saturated = acc["time_over"][i, loads]
+    out = {}
+    for name, limit, load, t in zip(actuator_names(scenario), limits, peaks, saturated):
+        out[name] = {"limit": float(limit), "peak_load": float(load),
+                     "peak_command": float(load * limit) if math.isfinite(limit) else None,
+                     "saturated_s": float(t)}
+    return out
+
+
+def actuator_row(result: RolloutResult, scenario: Scenario, i: int = 0):
+    """Requirement 6's (value text, threshold text, measured numbers)."""
+    peaks = actuator_peaks(result, scenario, i)
+    if not (scenario.actuators.limits and scenario.requirements.judge_actuators):
+        return ("not judged", "limits off" if not scenario.actuators.limits else "not judged",
+                {"actuators": peaks})
+    worst = max(peaks, key=lambda k: peaks[k]["peak_load"])
+    load = peaks[worst]["peak_load"]
+    saturated = max(p["saturated_s"] for p in peaks.values())
+    text = f"peak {100 * load:.3g} % of limit ({worst}), saturated {saturated:.3g} s"
+    return text, "<= 100 % of each limit", {"actuators": peaks,
+                                              "peak_load_fraction": load,
+                                              "most_loaded": worst}

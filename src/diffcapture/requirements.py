@@ -19,6 +19,10 @@ How each requirement is judged (the paper leaves the window open):
    the end (the paper: from t = 20 s on in its nominal case). `hold_from` is the first
    instant after the last violation of 1 or 4. Margin: (T - hold_from - hold_time) /
    hold_time.
+6. actuators (not one of the paper's five; `requirements.judge_actuators`): every
+   actuator's command stays within its limit (`actuators`) throughout. Margin: 1 - the
+   largest load |command| / limit over actuators and time; +inf when not judged (or no
+   actuator is limited), so it never fails and never enters a penalty.
 
 A diverged environment meets nothing. Every function is pure jnp on `Accumulators`, so
 the same code scores numpy results and runs under jit/grad in gradient tuning.
@@ -30,10 +34,11 @@ import math
 
 import jax.numpy as jnp
 
-from diffcapture.signals import SIGNAL_INDEX, Accumulators
+from diffcapture.signals import SIGNAL_INDEX, Accumulators, load_slice
 from diffcapture.scenario import Scenario
 
-REQUIREMENTS = ("contact_force", "distance", "base_motion", "target_motion", "hold")
+REQUIREMENTS = ("contact_force", "distance", "base_motion", "target_motion", "hold",
+                "actuators")
 
 _FORCES = [SIGNAL_INDEX["contact_force_arm1"], SIGNAL_INDEX["contact_force_arm2"]]
 _GAPS = [SIGNAL_INDEX["gap_arm1"], SIGNAL_INDEX["gap_arm2"]]
@@ -67,8 +72,11 @@ def requirement_margins(acc: Accumulators, scenario: Scenario,
     target = jnp.minimum((speed_thr - acc.final[..., _SPEED]) / speed_thr,
                          (rate_thr - acc.final[..., _RATE]) / rate_thr)
     hold = (duration - hold_from(acc, dt) - r.hold_time) / r.hold_time
+    loads = acc.peak[..., load_slice(scenario)]
+    judged = r.judge_actuators and scenario.actuators.limits
+    actuators = (1.0 - jnp.max(loads, axis=-1)) if judged else jnp.full_like(hold, jnp.inf)
     return {"contact_force": contact, "distance": distance, "base_motion": base,
-            "target_motion": target, "hold": hold}
+            "target_motion": target, "hold": hold, "actuators": actuators}
 
 
 def requirements_met(margins: dict[str, jnp.ndarray]) -> dict[str, jnp.ndarray]:

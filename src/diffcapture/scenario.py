@@ -132,12 +132,18 @@ class Target:
       square of the paper's mass and inertia has, sqrt(6 I / m) = 4.17 m.
     - `initial_gap`: 2 mm between each plate and the target face at t = 0, "end-effectors
       very close to the target" (Section 4), so contact starts within the first 0.1 s.
+    - `com_offset` (target frame, m): where the centre of mass sits relative to the
+      square's geometric centre. (0, 0): the paper gives no offset and places both
+      centres of mass on the x axis (Section 4); a non-cooperative target's centre of mass
+      is known only roughly, which the Monte-Carlo dispersions vary. The target spins
+      about its centre of mass and its initial velocity is that of its centre of mass.
     """
 
     mass: float = 2721.0
     inertia: float = 7895.0
     side: float | None = None
     initial_gap: float = 0.002
+    com_offset: tuple[float, float] = (0.0, 0.0)
 
     @property
     def target_side(self) -> float:
@@ -241,6 +247,9 @@ class Controller:
       in the units of M_i J (kg m) leaves the regular solution unchanged to 1e-10 and caps
       the gain near singular configurations at 1 / (2 lambda).
     - `period_steps`: the controller runs every this many physics steps (zero-order hold).
+    - `delay_steps`: a command reaches the actuators this many physics steps after the
+      state it was computed from. 0: the paper does not state a delay; a co-simulation's
+      exchange (Adams <-> Simulink) adds one, which calibration and Monte-Carlo vary.
     - `base_thrusters`: True (the paper's free-flying base under PD control, Eqs. 7-9,
       13). False makes the base free-floating: its three actuators stay silent, the arms
       keep their Impedance law unchanged, and nothing outside base, arms, plates and
@@ -250,7 +259,41 @@ class Controller:
     variant: str = "paper"
     pinv_damping: float = 1.0e-6
     period_steps: int = 1
+    delay_steps: int = 0
     base_thrusters: bool = True
+
+
+@dataclass(frozen=True)
+class Actuators:
+    """Limits and lag of the Section 3.1 actuators (open in the paper, which prices the
+    actions in Eq. 15 but limits none of them).
+
+    - `limits`: True clips every command at its limit inside the step (a smooth
+      saturation L tanh(u / L) when gradients are taken, see `rollout`); False leaves
+      them unlimited, the paper's idealisation.
+    - `base_force_limit` 100 N per body axis and `base_torque_limit` 100 N m: a
+      reaction-control system of 25 N-class hydrazine thrusters (the usual attitude and
+      translation size on spacecraft of a few hundred kg), four per axis for force
+      (4 x 25 N) and eight in couples at the corners of the 1 m base for torque
+      (8 x 25 N x 0.5 m, Section 2.1's base half-width as lever arm).
+    - `joint_torque_limit` 100 N m: the rated torque class of harmonic-drive joint
+      actuators of small space manipulators (roughly 50-200 N m for arms of 20 kg links,
+      Table 1).
+    The nominal capture of Section 4 (float32, 60 s) demands at most 39 N of base
+    force, 50 N m of base torque and 67 N m at arm 1's first joint, all at the impact,
+    so the limits bind only for gain sets or initial states that ask for more than such
+    hardware gives.
+    - `base_lag`, `joint_lag` (s): time constants of a first-order lag between command
+      and delivered force or torque; 0 (none) by default, as thruster valves (a few ms)
+      and joint current loops (sub-ms) are fast beside the 2 ms step.
+    """
+
+    limits: bool = True
+    base_force_limit: float = 100.0
+    base_torque_limit: float = 100.0
+    joint_torque_limit: float = 100.0
+    base_lag: float = 0.0
+    joint_lag: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -273,7 +316,13 @@ class Simulation:
 
 @dataclass(frozen=True)
 class Requirements:
-    """Section 4.1 thresholds (the paper's example values) and how they are judged."""
+    """Section 4.1 thresholds (the paper's example values) and how they are judged.
+
+    `judge_actuators`: requirement 6, "every actuator command within its limit"
+    (`actuators`), is judged and counts towards the verdict; False reports it as not
+    judged. It is not one of the paper's five; it makes a gain set that needs more than
+    the hardware gives fail instead of passing on forces it could not deliver.
+    """
 
     max_contact_force: float = 1.0
     distance_tolerance: float = 0.05
@@ -282,6 +331,7 @@ class Requirements:
     max_target_speed_cm_s: float = 0.5
     max_target_rate_deg_s: float = 0.05
     hold_time: float = 10.0
+    judge_actuators: bool = True
 
 
 @dataclass(frozen=True)
@@ -313,6 +363,7 @@ class Scenario:
     base_pd: BasePD = field(default_factory=BasePD)
     impedance: Impedance = field(default_factory=Impedance)
     controller: Controller = field(default_factory=Controller)
+    actuators: Actuators = field(default_factory=Actuators)
     simulation: Simulation = field(default_factory=Simulation)
     requirements: Requirements = field(default_factory=Requirements)
     cost: CostWeights = field(default_factory=CostWeights)
@@ -432,6 +483,12 @@ def validate(s: Scenario) -> None:
     if s.target.side is not None:
         _positive("target.side", s.target.side)
     _non_negative("target.initial_gap", s.target.initial_gap)
+    require(len(s.target.com_offset) == 2, "target.com_offset", "an (x, y) pair",
+            s.target.com_offset)
+    for v in s.target.com_offset:
+        _finite("target.com_offset", v)
+        require(abs(v) < s.target.target_side / 2, "target.com_offset",
+                f"inside the target (|x|, |y| < {s.target.target_side / 2:.4g} m)", v)
     for name in ("vx_cm_s", "vy_cm_s", "rate_deg_s"):
         _finite(f"target_motion.{name}", getattr(s.target_motion, name))
     c = s.contact
@@ -457,6 +514,15 @@ def validate(s: Scenario) -> None:
     _non_negative("controller.pinv_damping", ctl.pinv_damping)
     require(isinstance(ctl.period_steps, int) and ctl.period_steps >= 1,
              "controller.period_steps", "an integer >= 1", ctl.period_steps)
+    require(isinstance(ctl.delay_steps, int) and not isinstance(ctl.delay_steps, bool)
+            and 0 <= ctl.delay_steps <= 10000, "controller.delay_steps",
+            "an integer in [0, 10000]", ctl.delay_steps)
+    act = s.actuators
+    require(isinstance(act.limits, bool), "actuators.limits", "true or false", act.limits)
+    for name in ("base_force_limit", "base_torque_limit", "joint_torque_limit"):
+        _positive(f"actuators.{name}", getattr(act, name))
+    for name in ("base_lag", "joint_lag"):
+        _non_negative(f"actuators.{name}", getattr(act, name))
     require(isinstance(ctl.base_thrusters, bool), "controller.base_thrusters",
              "true or false", ctl.base_thrusters)
     sim = s.simulation
@@ -469,7 +535,11 @@ def validate(s: Scenario) -> None:
         require(isinstance(v, int) and v >= 1, f"simulation.{name}", "an integer >= 1", v)
     r = s.requirements
     for f_ in dataclasses.fields(r):
-        _positive(f"requirements.{f_.name}", getattr(r, f_.name))
+        if f_.name == "judge_actuators":
+            require(isinstance(r.judge_actuators, bool), "requirements.judge_actuators",
+                    "true or false", r.judge_actuators)
+        else:
+            _positive(f"requirements.{f_.name}", getattr(r, f_.name))
     require(len(s.cost.reference_scales) == 7, "cost.reference_scales",
              "seven numbers (Eq. 16)", s.cost.reference_scales)
     require(len(s.cost.relevance) == 7, "cost.relevance", "seven numbers (Eq. 16)",

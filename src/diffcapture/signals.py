@@ -37,8 +37,28 @@ SIGNAL_UNITS = {"contact_force_arm1": "N", "contact_force_arm2": "N", "gap_arm1"
                 "gap_arm2": "m", "base_displacement": "m", "base_attitude": "rad",
                 "target_speed": "m/s", "target_rate": "rad/s", "u_T_x": "N", "u_T_y": "N",
                 "u_R": "N m", "u_J": "N m"}
-ACCUMULATOR_FIELDS = ("peak", "integral", "last_exceed", "excess", "final",
+# After SIGNALS, one load signal per actuator (ctrl order): |demanded command| / limit,
+# dimensionless, 0 for an unlimited actuator, above 1 while it saturates.
+LOAD_PREFIX = "load_"
+ACCUMULATOR_FIELDS = ("peak", "integral", "last_exceed", "excess", "time_over", "final",
                       "first_contact", "last_contact")
+
+
+def actuator_names(s: Scenario) -> tuple[str, ...]:
+    """The actuators in ctrl order, named as in the model (mjcf.scenario_to_mjcf)."""
+    joints = tuple(f"arm{k + 1}_joint{j + 1}_torque" for k in range(s.arms.n_arms)
+                   for j in range(s.arms.n_links))
+    return ("base_force_x", "base_force_y", "base_torque_z") + joints
+
+
+def signal_names(s: Scenario) -> tuple[str, ...]:
+    """Every signal of the scenario's signal vector: SIGNALS, then the actuator loads."""
+    return SIGNALS + tuple(LOAD_PREFIX + a for a in actuator_names(s))
+
+
+def load_slice(s: Scenario) -> slice:
+    """Where the actuator loads sit in the signal vector."""
+    return slice(len(SIGNALS), len(signal_names(s)))
 
 
 @pytree_dataclass
@@ -48,36 +68,42 @@ class Accumulators:
     peak (K,) the maximum; integral (K,) the time integral (mean = integral / duration);
     last_exceed (K,) the last time the signal was above its threshold (-1: never);
     excess (K,) the time integral of max(signal - threshold, 0)^2 / threshold^2, a smooth
-    measure of violation; final (K,) the last value; first_contact, last_contact (n_arms,)
-    the first and last instant with a non-zero contact force (-1: never).
+    measure of violation; time_over (K,) the time spent above the threshold (for an
+    actuator load: the time in saturation); final (K,) the last value; first_contact,
+    last_contact (n_arms,) the first and last instant with a non-zero contact force (-1:
+    never). K is len(signal_names(scenario)).
     """
 
     peak: jax.Array
     integral: jax.Array
     last_exceed: jax.Array
     excess: jax.Array
+    time_over: jax.Array
     final: jax.Array
     first_contact: jax.Array
     last_contact: jax.Array
 
 
-def initial_accumulators(n_arms: int, dtype, xp=jnp) -> Accumulators:
+def initial_accumulators(s: Scenario, dtype, xp=jnp) -> Accumulators:
     """Accumulators before the first step (xp: jax.numpy inside jit, numpy on the host)."""
-    k = len(SIGNALS)
+    k, n_arms = len(signal_names(s)), s.arms.n_arms
     return Accumulators(peak=xp.full(k, -xp.inf, dtype), integral=xp.zeros(k, dtype),
                         last_exceed=xp.full(k, -1.0, dtype), excess=xp.zeros(k, dtype),
-                        final=xp.zeros(k, dtype), first_contact=xp.full(n_arms, -1.0, dtype),
+                        time_over=xp.zeros(k, dtype), final=xp.zeros(k, dtype),
+                        first_contact=xp.full(n_arms, -1.0, dtype),
                         last_contact=xp.full(n_arms, -1.0, dtype))
 
 
 def signal_thresholds(s: Scenario, dtype=None) -> jax.Array:
-    """Per-signal threshold for last_exceed / excess (Section 4.1); inf where none."""
+    """Per-signal threshold for last_exceed / excess / time_over (Section 4.1; 1 for an
+    actuator load, its limit); inf where none."""
     r = s.requirements
     inf = math.inf
     values = [r.max_contact_force, r.max_contact_force, r.distance_tolerance,
               r.distance_tolerance, r.max_base_displacement,
               math.radians(r.max_base_attitude_deg), r.max_target_speed_cm_s / 100,
               math.radians(r.max_target_rate_deg_s), inf, inf, inf, inf]
+    values += [1.0] * len(actuator_names(s))
     return jnp.asarray(values, dtype or jnp.result_type(float))
 
 
@@ -95,6 +121,7 @@ def accumulate(acc: Accumulators, sig, t, dt, thresholds, active, xp=jnp) -> Acc
         integral=acc.integral + sig * dt,
         last_exceed=xp.where(over, t, acc.last_exceed),
         excess=acc.excess + excess * dt,
+        time_over=acc.time_over + xp.where(over, dt, 0.0),
         final=sig,
         first_contact=xp.where(touching & (acc.first_contact < 0), t, acc.first_contact),
         last_contact=xp.where(touching, t, acc.last_contact),
@@ -129,7 +156,7 @@ def accumulators_from_samples(signals: np.ndarray, signal_time: np.ndarray, samp
     """
     raw = np.asarray(signals)
     thr = np.asarray(signal_thresholds(scenario)).astype(raw.dtype).astype(np.float64)
-    acc = initial_accumulators(scenario.arms.n_arms, np.float64, xp=np)
+    acc = initial_accumulators(scenario, np.float64, xp=np)
     for sig, t in zip(raw.astype(np.float64), np.asarray(signal_time, np.float64)):
         acc = accumulate(acc, sig, t, sample_dt, thr, True, xp=np)
     out = {k: np.asarray(getattr(acc, k), np.float64) for k in ACCUMULATOR_FIELDS}

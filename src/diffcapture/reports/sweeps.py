@@ -68,7 +68,7 @@ def grid_markdown(res: GridResult, scenario_note: str = "") -> str:
         out += [scenario_note, ""]
     out += lines + [""]
     out.append("failed: numbers of the Section 4.1 requirements not met (1 contact force, "
-               "2 distance, 3 base motion, 4 target motion, 5 hold). Bold: the best set "
+               "2 distance, 3 base motion, 4 target motion, 5 hold, 6 actuators). Bold: the best set "
                "(smallest Eq. 15 J among those that pass).")
     agree = res.agreement()
     if agree is not None:
@@ -170,7 +170,7 @@ def table3_markdown(res: ApplicabilityResult) -> str:
             n_ok = int(passed[g, di].sum())
             out += ["", f"{n_ok} of {passed[g, di].size} initial states pass.", ""]
     out.append("✗ n,m: the numbers of the Section 4.1 requirements not met (1 contact "
-               "force, 2 distance, 3 base motion, 4 target motion, 5 hold).")
+               "force, 2 distance, 3 base motion, 4 target motion, 5 hold, 6 actuators).")
     return "\n".join(out) + "\n"
 
 
