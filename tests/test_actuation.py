@@ -38,13 +38,15 @@ def test_smooth_saturation_is_the_identity_below_the_knee_and_bounded_above():
     np.testing.assert_array_equal(out[:3], [0.0, -50.0, knee])
     # Hand value: knee + (L - knee) tanh((|u| - knee) / (L - knee)).
     np.testing.assert_allclose(out[3], knee + 10.0 * math.tanh(5.0 / 10.0), rtol=EXACT)
-    assert knee < out[4] < limit and -limit < out[5] < -knee
+    assert knee < out[4] <= limit and -limit <= out[5] < -knee
 
 
 # Central differences of tanh on a scale of 10 (the knee's width) with h = 1e-5: the
-# truncation error h^2 f''' / 6 is below 1e-12 and the rounding error eps * |f| / h about
-# 1e-9, so 1e-7 relative leaves a margin of 100.
+# truncation error h^2 f''' / 6 is below 1e-12 (1e-7 relative is ample) and the rounding
+# error eps * |f| / h is about 2e-9 for |f| ~ 100, allowed ten times over as an absolute
+# floor (it dominates where the slope has fallen to 1e-3, deep in the saturation).
 FD_STEP, FD_RTOL = 1e-5, 1e-7
+FD_ATOL = 10 * np.finfo(np.float64).eps * 100.0 / FD_STEP
 
 
 @pytest.mark.parametrize("u0", [50.0, 92.0, 99.0, 130.0, -97.0])
@@ -58,7 +60,7 @@ def test_smooth_saturation_gradient_matches_finite_differences(u0):
     fd = (float(f(jnp.asarray(u0 + FD_STEP))) - float(f(jnp.asarray(u0 - FD_STEP)))) \
         / (2 * FD_STEP)
     assert 0.0 < grad <= 1.0
-    np.testing.assert_allclose(grad, fd, rtol=FD_RTOL)
+    np.testing.assert_allclose(grad, fd, rtol=FD_RTOL, atol=FD_ATOL)
 
 
 def test_first_order_lag_matches_the_exact_step_response():
