@@ -18,9 +18,12 @@ GRID_BEST = DEFAULT_GRID_DIR / "best.toml"
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     """--scenario FILE and --set section.key=value, shared by every job."""
-    p.add_argument("--scenario", metavar="FILE", help="scenario TOML file")
+    p.add_argument("--scenario", metavar="FILE", help="scenario TOML file, e.g. one written by `diffcapture scenario --write` "
+                        "(default: the built-in scenario, the paper's system)")
     p.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
-                   dest="overrides", help="override one scenario value (repeatable)")
+                   dest="overrides", help="override one scenario value, in the unit its key names (SI unless "
+                        "the key ends in _deg, _cm_s or _deg_s), e.g. target.mass=3000; "
+                        "applied after --scenario, repeatable (default: none)")
 
 
 def scenario_from_args(args):
@@ -44,15 +47,19 @@ def floats(text: str) -> list[float]:
 
 def add_batch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S",
-                   help="simulated seconds per rollout (default: the scenario's, 60 s)")
+                   help="simulated seconds per rollout (default: simulation.duration, 60 s)")
     p.add_argument("--max-batch", type=int, metavar="N",
                    help="most rollouts in one chunk (default: 64 on a CPU, 8192 on a GPU)")
     p.add_argument("--no-resume", action="store_true",
-                   help="ignore finished chunks of an earlier run and recompute them")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+                   help="ignore finished chunks of an earlier run and recompute them "
+                        "(default: reuse them, the run resumes)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress output (default: a bar on a terminal, else a line "
+                        "every few seconds, on stderr)")
     p.add_argument("--part", metavar="I/N",
                    help="compute only chunks c with c %% N == I, for N hosts or jobs sharing "
-                        "--out; 'auto' takes I and N from jax.distributed (docs/scaling.md)")
+                        "--out; 'auto' takes I and N from jax.distributed (docs/scaling.md) "
+                        "(default: every chunk)")
 
 
 def _part(args):

@@ -9,7 +9,7 @@ def register(sub) -> None:
     p = sub.add_parser("export-mjcf", help="write the scenario's model as MJCF for plain MuJoCo",
                        description="Writes the model that every job simulates as an MJCF "
                                    "file that C MuJoCo opens.")
-    p.add_argument("path", help="output .xml file")
+    p.add_argument("path", help="output .xml file (required)")
     add_scenario_arguments(p)
     p.set_defaults(func=run)
 

@@ -14,7 +14,8 @@ def register(sub) -> None:
     g = sub.add_parser(
         "grid", help="run a gain grid (default: the paper's Table 2) and pick the best set",
         description="Runs every gain set of a grid on the scenario's nominal target motion "
-                    "in one batch; writes grid.csv, grid.md, best.toml and summary.json.")
+                    "in one batch; writes grid.csv, grid.md, best.toml, summary.json and "
+                    "README.md.")
     g.add_argument("--out", metavar="DIR", default=str(DEFAULT_GRID_DIR),
                    help=f"output folder (default {DEFAULT_GRID_DIR})")
     g.add_argument("--grid", metavar="FILE",

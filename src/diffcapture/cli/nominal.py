@@ -38,8 +38,8 @@ def register(subparsers) -> None:
         "nominal", help="run the nominal capture (Section 4) and write Figs. 5-10, an "
                         "animation, summary.json and trajectory.npz",
         description="Runs the nominal capture of Section 4 with one gain set and writes "
-                    "Figs. 5-10 (PNG), capture.gif, summary.json, trajectory.npz and "
-                    "gains.toml. Runs on the CPU in JAX's default float type (float32; "
+                    "Figs. 5-10 (PNG), actuator and plate-spring figures, capture.gif, "
+                    "summary.json, trajectory.npz, gains.toml and README.md. Runs on the CPU in JAX's default float type (float32; "
                     "set JAX_ENABLE_X64=1 for float64).")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                    help=f"output folder (default {DEFAULT_OUT})")
@@ -51,11 +51,14 @@ def register(subparsers) -> None:
                         "written it, else the scenario's [impedance]/[base_pd]")
     p.add_argument("--gain", metavar="NAME=VALUE", action="append", default=[],
                    dest="gain_overrides",
-                   help="override one gain, e.g. m_T=20 or c_T=[500,600] (repeatable)")
+                   help="override one gain in SI units (m_T kg, c_T N s/m, k_T N/m, m_R kg m^2, "
+                        "c_R N m s/rad, k_R N m/rad), e.g. m_T=20 or c_T=[500,600] for one "
+                        "value per arm (repeatable; default: none)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
-                   help="simulated time (default simulation.duration, 60 s)")
+                   help="simulated time, s (default simulation.duration, 60 s)")
     p.add_argument("--contact", choices=("penalty", "mjx"),
-                   help="contact law (default contact.law)")
+                   help="contact law: penalty (k d^1.5, computed in JAX) or mjx (MuJoCo's soft "
+                        "contact) (default contact.law, penalty)")
     p.add_argument("--platform", choices=("cpu", "default"), default="cpu",
                    help="where to run: cpu (default) or JAX's default device (a GPU if any)")
     p.set_defaults(func=run)

@@ -15,8 +15,10 @@ from diffcapture.cli.common import (DEFAULT_GRID_DIR, DEFAULT_RANGE_DIR, GRID_BE
 def register(sub) -> None:
     r = sub.add_parser(
         "range", help="applicability range of a gain set over the target's initial state",
-        description="Table 3's layout (speed 2.5-12.5 cm/s x rate 0.5-3 deg/s) with the "
-                    "best gain set of `diffcapture grid`; --fine N M for a finer map.")
+        description="Runs Table 3's layout (target speed 2.5-12.5 cm/s x spin rate 0.5-3 "
+                    "deg/s, head-on) with the best gain set of `diffcapture grid` (or "
+                    "--gains) and writes table3.md, table3.csv, table3_summary.json and "
+                    "README.md; --fine N M adds a finer map (map.csv, heatmaps).")
     r.add_argument("--out", metavar="DIR", default=str(DEFAULT_RANGE_DIR),
                    help=f"output folder (default {DEFAULT_RANGE_DIR})")
     r.add_argument("--gains", metavar="FILE", action="append", default=[],
@@ -24,12 +26,13 @@ def register(sub) -> None:
                         f"(default: {DEFAULT_GRID_DIR / 'best.toml'} if it exists, else the "
                         "scenario's gains)")
     r.add_argument("--fine", nargs=2, type=int, metavar=("N", "M"),
-                   help="also a map of N speeds x M rates over Table 3's ranges")
+                   help="also a map of N speeds x M rates over Table 3's ranges, 2.5-12.5 "
+                        "cm/s and 0.5-3 deg/s (default: Table 3's cells only)")
     r.add_argument("--directions", type=int, default=1, metavar="K",
                    help="velocity directions in the fine map, spread over 180 +- "
                         "--direction-span deg (default 1: head-on)")
     r.add_argument("--direction-span", type=float, default=45.0, metavar="DEG",
-                   help="half-width of the direction range (default 45)")
+                   help="half-width of the direction range, deg (default 45)")
     add_scenario_arguments(r)
     add_batch_arguments(r)
     r.set_defaults(func=run)

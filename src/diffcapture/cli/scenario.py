@@ -10,8 +10,9 @@ def register(sub) -> None:
         "scenario", help="print (or write) the effective scenario as TOML",
         description="Prints the scenario that the other commands would run (defaults, "
                     "--scenario file and --set overrides applied) as a TOML file that "
-                    "--scenario reads back.")
-    p.add_argument("--write", metavar="FILE", help="write it to FILE instead of stdout")
+                    "--scenario reads back unchanged: every key, each with a comment "
+                    "giving its unit, its meaning and where its default comes from.")
+    p.add_argument("--write", metavar="FILE", help="write it to FILE instead of stdout (default: stdout)")
     add_scenario_arguments(p)
     p.set_defaults(func=run)
 

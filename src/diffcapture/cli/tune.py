@@ -15,10 +15,13 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "tune", help="tune the gains by gradient descent on Eq. 15 (+ requirement penalties)",
         description="Tunes the Impedance (and optionally base PD) gains with Adam on the "
-                    "exact Eq. 15 cost plus smooth Section 4.1 penalties, by reverse-mode "
-                    "autodiff through the checkpointed rollout. Runs in float32, or float64 "
-                    "when JAX_ENABLE_X64=1 is set in the environment.")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+                    "exact Eq. 15 cost plus smooth Section 4.1 penalties, by exact "
+                    "autodiff through the rollout: reverse mode through checkpointed "
+                    "chunks (default) or forward mode (--gradient forward). Gains are "
+                    "searched in log space. Writes history.csv, best.toml, summary.json, "
+                    "J_vs_iteration.png and README.md into --out. Runs in float32, or "
+                    "float64 when JAX_ENABLE_X64=1 is set in the environment.")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (required)")
     p.add_argument("--start", action="append", default=[], metavar="FILE|table2:ROW|default",
                    help="a start: a gains TOML file (a tune or grid best.toml), a Table 2 "
                         "set number, or the scenario's gains (repeatable; default: the "
@@ -26,36 +29,70 @@ def register(subparsers) -> None:
     p.add_argument("--starts", type=int, default=None, metavar="N",
                    help="number of starts: the given ones, filled up with log-normal "
                         "perturbations of the first (default: as many as --start)")
-    p.add_argument("--spread", type=float, default=0.5,
-                   help="std of the log-gain perturbations of extra starts (default 0.5)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--iterations", type=int, default=TuneOptions.iterations)
+    p.add_argument("--spread", type=float, default=0.5, metavar="STD",
+                   help="standard deviation of the natural-log gain perturbations of extra "
+                        "starts, dimensionless (default 0.5: a factor of about 1.6)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="random seed of the extra starts and of --robust-samples (default 0)")
+    p.add_argument("--iterations", type=int, default=TuneOptions.iterations, metavar="N",
+                   help="gradient evaluations per start; the best evaluated iterate is kept "
+                        f"(default {TuneOptions.iterations})")
     p.add_argument("--lr", type=float, default=TuneOptions.learning_rate,
-                   help="Adam learning rate in log-gain space (default 0.05)")
-    p.add_argument("--schedule", choices=SCHEDULES, default="constant")
-    p.add_argument("--final-lr-fraction", type=float, default=TuneOptions.final_lr_fraction)
-    p.add_argument("--clip", type=float, default=TuneOptions.clip_norm,
-                   help="global gradient-norm clip (default 1)")
-    p.add_argument("--per-arm", action="store_true", help="one impedance set per arm")
-    p.add_argument("--tune-base-pd", action="store_true", help="also tune the base PD gains")
+                   help="Adam learning rate in natural-log-gain space, per iteration "
+                        f"(default {TuneOptions.learning_rate:g}: about 5 %% a step)")
+    p.add_argument("--schedule", choices=SCHEDULES, default=TuneOptions.schedule,
+                   help="learning-rate schedule over the iterations: constant, cosine or "
+                        "exponential decay to --final-lr-fraction of --lr "
+                        f"(default {TuneOptions.schedule})")
+    p.add_argument("--final-lr-fraction", type=float, default=TuneOptions.final_lr_fraction,
+                   metavar="F",
+                   help="the decaying schedules' last rate as a fraction of --lr, in (0, 1] "
+                        f"(default {TuneOptions.final_lr_fraction:g})")
+    p.add_argument("--clip", type=float, default=TuneOptions.clip_norm, metavar="NORM",
+                   help="global-norm clip of the log-space gradient before Adam "
+                        f"(default {TuneOptions.clip_norm:g})")
+    p.add_argument("--per-arm", action="store_true",
+                   help="one impedance set per arm (default: one set shared by both arms)")
+    p.add_argument("--tune-base-pd", action="store_true",
+                   help="also tune the base PD gains kp_T, kp_R, kd_T, kd_R of Eq. 8 "
+                        "(default: they stay at the start's values)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="simulated seconds (default: the scenario's, 60 s)")
-    p.add_argument("--chunk-steps", type=int, default=None,
-                   help="steps per checkpointed chunk (default: the scenario's)")
-    p.add_argument("--penalty-weight", type=float, default=TuneOptions.penalty_weight)
-    p.add_argument("--penalty-margin", type=float, default=TuneOptions.penalty_margin)
-    p.add_argument("--hold-weight", type=float, default=TuneOptions.hold_weight)
+    p.add_argument("--chunk-steps", type=int, default=None, metavar="N",
+                   help="physics steps per checkpointed chunk; reverse mode keeps one state "
+                        "per chunk (default: simulation.chunk_steps, 2000)")
+    p.add_argument("--penalty-weight", type=float, default=TuneOptions.penalty_weight,
+                   metavar="W",
+                   help="w of the requirement penalty w * sum max(delta - margin, 0)^2 added "
+                        f"to J, dimensionless like J (default {TuneOptions.penalty_weight:g})")
+    p.add_argument("--penalty-margin", type=float, default=TuneOptions.penalty_margin,
+                   metavar="DELTA",
+                   help="delta of the penalty, a fraction of each threshold: a requirement is "
+                        "penalised until its margin reaches delta "
+                        f"(default {TuneOptions.penalty_margin:g})")
+    p.add_argument("--hold-weight", type=float, default=TuneOptions.hold_weight,
+                   metavar="W",
+                   help="w_hold of the smooth stand-in for the hold requirement (5) while it "
+                        f"is violated, dimensionless (default {TuneOptions.hold_weight:g})")
     p.add_argument("--robust", action="store_true",
-                   help="average the objective over a set of target initial conditions")
-    p.add_argument("--robust-speeds", default="2.5,7.5,12.5", metavar="CM_S,...")
-    p.add_argument("--robust-rates", default="0.5,1.5,3", metavar="DEG_S,...")
-    p.add_argument("--robust-directions", default="180", metavar="DEG,...")
+                   help="average the objective over a set of target initial conditions "
+                        "(default: the scenario's nominal target motion only)")
+    p.add_argument("--robust-speeds", default="2.5,7.5,12.5", metavar="CM_S,...",
+                   help="target initial speeds of --robust, cm/s (default 2.5,7.5,12.5: "
+                        "Table 3's range)")
+    p.add_argument("--robust-rates", default="0.5,1.5,3", metavar="DEG_S,...",
+                   help="target initial spin rates of --robust, deg/s (default 0.5,1.5,3: "
+                        "Table 3's range)")
+    p.add_argument("--robust-directions", default="180", metavar="DEG,...",
+                   help="directions of the target's initial velocity, deg from the base x "
+                        "axis (default 180: head-on)")
     p.add_argument("--robust-samples", type=int, default=None, metavar="N",
                    help="instead of the grid, N random initial conditions over the ranges "
-                        "of the speeds, rates and directions given")
+                        "of the speeds, rates and directions given (default: the grid)")
     p.add_argument("--gradient", choices=GRADIENT_MODES, default=TuneOptions.gradient,
                    help="reverse-mode (checkpointed) or forward-mode autodiff; exact "
-                        "either way, forward is faster on a GPU for these few gains")
+                        "either way, forward is faster on a GPU for these few gains "
+                        f"(default {TuneOptions.gradient})")
     p.add_argument("--grid-best", metavar="FILE", default=None,
                    help="the grid's best.toml (default runs/grid/best.toml if it exists): "
                         "its J under the same objective is drawn as a line on the plot and "

@@ -1,0 +1,64 @@
+"""The command line explains itself: every option of every command has a help text that
+gives its default, and building the help never imports the heavy libraries."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+
+from diffcapture.cli import COMMANDS, build_parser
+
+HEAVY = ("jax", "jaxlib", "mujoco", "matplotlib", "numpy", "optax")
+
+
+def _subparsers():
+    parser = build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices
+
+
+def test_every_command_is_described():
+    subs = _subparsers()
+    assert set(subs) == {c.replace("_", "-") for c in COMMANDS}
+    for name, p in subs.items():
+        assert p.description and len(p.description) > 40, f"{name}: no description"
+
+
+@pytest.mark.parametrize("command", [c.replace("_", "-") for c in COMMANDS])
+def test_every_option_has_help_with_default(command):
+    p = _subparsers()[command]
+    for action in p._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        name = "/".join(action.option_strings) or action.dest
+        assert action.help and action.help != argparse.SUPPRESS, f"{command} {name}: no help"
+        assert "default" in action.help or "required" in action.help, (
+            f"{command} {name}: help does not state its default: {action.help!r}")
+
+
+def test_tune_description_names_both_gradient_modes():
+    text = _subparsers()["tune"].description
+    assert "reverse mode" in text and "forward mode" in text
+
+
+def test_importing_the_cli_module_does_not_import_jax():
+    """Importing the command-line module (what `diffcapture --help` does first) and
+    printing every command's help, in a fresh interpreter: none of the heavy libraries
+    may be loaded. (How long it takes is measured by benchmarks/cli_latency.py, not here:
+    no wall-clock limits in tests.)"""
+    code = ("import sys, contextlib, io\n"
+            "import diffcapture.cli as cli\n"
+            f"for c in {[c.replace('_', '-') for c in COMMANDS]!r} + [None]:\n"
+            "    argv = [c, '--help'] if c else ['--help']\n"
+            "    with contextlib.redirect_stdout(io.StringIO()):\n"
+            "        try:\n"
+            "            cli.main(argv)\n"
+            "        except SystemExit:\n"
+            "            pass\n"
+            f"print(','.join(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "", f"importing diffcapture.cli and printing --help imported {out}"
