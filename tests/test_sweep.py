@@ -10,6 +10,7 @@ shape, a chunk of two environments of 0.2 s.
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import subprocess
@@ -21,7 +22,7 @@ import numpy as np
 import pytest
 
 from diffcapture import Scenario, cli
-from diffcapture.batch import ChunkLayout, IncompleteSweep, run_batch
+from diffcapture.batch import ChunkLayout, IncompleteSweep, ProgressBar, run_batch
 from diffcapture.conditions import (TABLE3_RATES_DEG_S, TABLE3_SPEEDS_CM_S, table3_layout,
                                     target_states)
 from diffcapture.errors import (EmptyRangeError, InvalidGainError, NegativeGainError,
@@ -186,9 +187,14 @@ def test_interrupted_grid_resumes_to_identical_csv(scenario, uninterrupted, tmp_
                  cache_dir=tmp_path / "chunks", progress=stop_after_first_chunk)
     saved = sorted(p.name for p in (tmp_path / "chunks").rglob("*.npz"))
     assert saved == ["chunk_00000.npz"]  # nothing half-written
+    log = io.StringIO()  # not a terminal: plain lines
     res_b = run_grid(_three_sets(scenario), scenario, duration=DURATION, max_batch=MAX_BATCH,
-                     cache_dir=tmp_path / "chunks")
+                     cache_dir=tmp_path / "chunks", progress=ProgressBar("grid", stream=log))
     assert res_b.run.computed_chunks == [1] and res_b.run.key == res_a.run.key
+    lines = log.getvalue().splitlines()
+    assert lines[0].startswith("grid: resuming: 1 of 2 chunks reused from an earlier run")
+    assert lines[1].startswith("grid: compiling the rollout of 2 x 0.2 s")
+    assert lines[-1].startswith("grid: 2.0/2 chunks") and lines[-1].endswith("ETA 0:00:00")
     write_grid_outputs(res_b, scenario, tmp_path)
     for name in ("grid.csv", "grid.md"):
         assert (tmp_path / name).read_bytes() == (out_a / name).read_bytes()

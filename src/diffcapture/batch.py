@@ -9,7 +9,8 @@ each chunk is sharded over every local device along its batch axis (`jax.make_me
 with the same arguments loads the finished chunks and computes only the rest, and gives
 the same results as an uninterrupted run. Each element is independent (the rollout
 freezes and flags an element that diverges), so one bad gain set changes nothing else in
-its chunk. Progress and time estimates are reported from the host between chunks.
+its chunk. Progress (a line on resume, one before compiling, fractional updates after
+each time chunk of the rollout) and time estimates are reported from the host.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 import os
 import sys
 import time
@@ -203,6 +205,10 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
         if cache_dir is None or not (m >= 1 and 0 <= i < m):
             raise GridError(f"part {i}/{m}: needs a cache folder and 0 <= i < n")
     rollout = None
+    if progress is not None and chunk_dir is not None and hasattr(progress, "resumed"):
+        reused = sum((chunk_dir / f"chunk_{c:05d}.npz").exists()
+                     for c in range(layout.n_chunks))
+        progress.resumed(reused, layout.n_chunks, chunk_dir)
     missing: list[int] = []
     pieces: list[dict[str, np.ndarray]] = []
     run = BatchRun(result=None, key=key, layout=layout, n_devices=n_dev)  # type: ignore
@@ -216,6 +222,8 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
             continue
         else:
             if rollout is None:
+                if progress is not None and hasattr(progress, "compiling"):
+                    progress.compiling(f"the rollout of {layout.size} x {duration:g} s")
                 rollout = _rollout(scenario, duration, dtype_name, devices)
             t0 = time.perf_counter()
             g = _slice_pad(gains, lo, hi, layout.size)
@@ -251,44 +259,108 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
     return run
 
 
-class ProgressBar:
-    """A one-line progress bar with ETA over chunks, on stderr.
+# Measured compile times of the rollout a job runs before its first progress update, by
+# backend: the figure the "compiling ..." line quotes (compiling depends little on the
+# batch size; JAX's persistent cache, where one is set, skips most of it).
+COMPILE_SECONDS = {
+    ("cpu", "sweep"): (25.3, "a 2-core CPU, batch 64, "
+                             "benchmarks/results/cli_latency-cpu-2026-12-16.json"),
+    ("cpu", "nominal"): (12.6, "a 2-core CPU, "
+                               "benchmarks/results/cli_latency-cpu-2026-12-16.json"),
+    ("gpu", "sweep"): (11.6, "an H200, benchmarks/results/sweep_speed-NVIDIA-H200-2026-12-13.json"),
+}
 
-    The ETA is extrapolated from the chunks computed in this run only: a chunk loaded
-    from an earlier run arrives as a whole number with no fractional update before it.
+
+def compile_estimate(backend: str | None = None,
+                     job: str = "sweep") -> tuple[float | None, str]:
+    """(seconds, where the figure comes from) for compiling the rollout of a job
+    ("sweep" or "nominal") on a backend (default: JAX's)."""
+    backend = backend or jax.default_backend()
+    return COMPILE_SECONDS.get((backend, job), (None, "not measured on this backend"))
+
+
+class ProgressBar:
+    """Progress with elapsed time and ETA, on stderr.
+
+    `__call__(done, total)` takes the units done (chunks of a sweep, or with `chunked =
+    False` any measure such as simulated seconds). A terminal gets one bar redrawn in
+    place; any other stream (a log file, a pipe) a line at most every `every_s` seconds
+    and the final one. The ETA is the remaining units over the rate measured between
+    updates of this run, so neither compilation (before the first update) nor chunks
+    loaded from an earlier run (a whole number with no fractional update before it)
+    distort it; until two updates have been seen it reads "?".
+    `resumed` and `compiling` print one line each, before the work starts.
     """
 
-    def __init__(self, label: str, stream=None, width: int = 30):
+    def __init__(self, label: str, stream=None, width: int = 30, *, every_s: float = 5.0,
+                 unit: str = "chunks", chunked: bool = True, clock=time.perf_counter):
         self.label = label
         self.stream = stream or sys.stderr
         self.width = width
-        self._t0 = time.perf_counter()
+        self.every_s = every_s
+        self.unit = unit
+        self.chunked = chunked
+        self._clock = clock
+        self._t0 = clock()
         self._loaded = 0.0
         self._prev_whole = 0.0
         self._saw_fraction = False
+        self._first: tuple[float, float] | None = None  # (time, computed) at 1st update
+        self._last_print = -math.inf
         self._tty = getattr(self.stream, "isatty", lambda: False)()
 
-    def __call__(self, done: float, total: int) -> None:
+    def _line(self, text: str) -> None:
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def resumed(self, reused: int, total: int, where: str | Path | None = None) -> None:
+        """Says how many chunks an earlier run left finished (and will be reused)."""
+        if reused:
+            self._line(f"{self.label}: resuming: {reused} of {total} chunks reused from an "
+                       f"earlier run{f' ({where})' if where else ''}; computing the other "
+                       f"{total - reused}")
+
+    def compiling(self, what: str = "the rollout", backend: str | None = None,
+                  job: str = "sweep") -> None:
+        seconds, source = compile_estimate(backend, job)
+        about = (f"about {seconds:.0f} s on a first run, measured on {source}"
+                 if seconds is not None else source)
+        self._line(f"{self.label}: compiling {what} ({about}; a warm compilation cache "
+                   "is faster) ...")
+
+    def __call__(self, done: float, total: float) -> None:
+        now = self._clock()
         whole = float(done).is_integer()
-        if whole:
+        loaded = False
+        if self.chunked and whole:
             if not self._saw_fraction:
                 self._loaded += done - self._prev_whole
+                loaded = True  # the resume line said so already
             self._prev_whole, self._saw_fraction = done, False
         else:
             self._saw_fraction = True
-            if not self._tty:
-                return
-        elapsed = time.perf_counter() - self._t0
         computed = done - self._loaded
         remaining = total - done
-        eta = "0:00:00" if remaining <= 0 else (
-            "?" if computed <= 0 else _hms(elapsed / computed * remaining))
+        if computed > 0 and self._first is None:
+            self._first = (now, computed)
+        final = remaining <= 0
+        if not final and not self._tty and (loaded or now - self._last_print < self.every_s):
+            return
+        self._last_print = now
+        eta = "0:00:00" if final else "?"
+        if not final and self._first is not None and computed > self._first[1]:
+            rate = (computed - self._first[1]) / max(now - self._first[0], 1e-9)
+            eta = _hms(remaining / rate)
         fill = int(round(done / total * self.width)) if total else self.width
-        line = (f"{self.label} [{'#' * fill}{'.' * (self.width - fill)}] "
-                f"{done:.1f}/{total} chunks  elapsed {_hms(elapsed)}  ETA {eta}")
-        end = "\n" if remaining <= 0 or not self._tty else ""
-        self.stream.write(("\r" if self._tty else "") + line + end)
-        self.stream.flush()
+        fill = min(max(fill, 0), self.width)
+        value = f"{done:.1f}/{total:g} {self.unit}"
+        if self._tty:
+            line = (f"\r{self.label} [{'#' * fill}{'.' * (self.width - fill)}] {value}  "
+                    f"elapsed {_hms(now - self._t0)}  ETA {eta}")
+            self.stream.write(line + ("\n" if final else ""))
+            self.stream.flush()
+        else:
+            self._line(f"{self.label}: {value}, elapsed {_hms(now - self._t0)}, ETA {eta}")
 
 
 def _hms(seconds: float) -> str:

@@ -43,7 +43,9 @@ def run(args) -> int:
     print(f"{summary['n_passed']} of {summary['n_sets']} gain sets met every requirement "
           f"({summary['n_diverged']} diverged); {res.wall_s:.1f} s wall")
     agree = summary["agreement"]
-    if agree:
+    if agree and summary["agreement_caveat"]:
+        print(f"agreement with the paper's Table 2: {summary['agreement_caveat']}")
+    elif agree:
         print(f"agreement with the paper's Table 2: {agree['agree']} of {agree['of']}")
     if summary["best"]:
         print(f"best set: {summary['best']['set']} (J = {summary['best']['J']:.4g}) "

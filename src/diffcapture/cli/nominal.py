@@ -19,17 +19,16 @@ from diffcapture.errors import ScenarioError
 DEFAULT_OUT = "runs/nominal"
 
 
-def _progress_printer(duration: float, steps_total: int):
-    t0 = time.perf_counter()
-    tty = sys.stderr.isatty()
+def _progress_printer(duration: float):
+    """The rollout's progress(done_steps, total_steps) as a bar in simulated seconds."""
+    from diffcapture.batch import ProgressBar
+
+    bar = ProgressBar("nominal", unit="s simulated", chunked=False)
 
     def progress(done: int, total: int) -> None:
-        wall = time.perf_counter() - t0
-        line = (f"nominal: {duration * done / total:6.1f} / {duration:g} s simulated, "
-                f"{wall:6.1f} s wall")
-        end = "\r" if tty and done < total else "\n"
-        print(line, end=end, file=sys.stderr, flush=True)
+        bar(duration * done / total, duration)
 
+    progress.bar = bar
     return progress
 
 
@@ -89,9 +88,10 @@ def run(args) -> int:
         tables = merge_gain_tables(tables, parse_gain_override(text), s, f"--gain {text}")
     device = jax.devices("cpu")[0] if args.platform == "cpu" else jax.devices()[0]
     print(f"nominal: {s.simulation.duration:g} s on {device.platform} "
-          f"({device.device_kind}), compiling...", file=sys.stderr, flush=True)
-    bundle, result, ev, timings = run_nominal(
-        s, tables, device=device, progress=_progress_printer(s.simulation.duration, s.n_steps))
+          f"({device.device_kind})", file=sys.stderr, flush=True)
+    progress = _progress_printer(s.simulation.duration)
+    progress.bar.compiling("the logged rollout", device.platform, job="nominal")
+    bundle, result, ev, timings = run_nominal(s, tables, device=device, progress=progress)
     summary = write_outputs(args.out, bundle, result, ev, tables, device, timings)
     print(format_table(requirement_rows(result, ev, s), ev))
     print(f"wall time {time.perf_counter() - t_start:.1f} s (simulation "

@@ -3,12 +3,19 @@ from one or many starts, on the nominal target state or a robust set of them."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
-from diffcapture.cli.common import GRID_BEST, add_scenario_arguments, floats, scenario_from_args
+from diffcapture.cli.common import (GRID_BEST, add_scenario_arguments, duration_words, floats,
+                                    scenario_from_args)
 from diffcapture.errors import ScenarioError
 from diffcapture.scenario import require
 from diffcapture.tune_options import GRADIENT_MODES, SCHEDULES, TuneOptions
+
+# The measured figure the "compiling" line quotes (docs/results/tune-nominal-cpu/
+# summary.json, compile_s): forward mode, 60 s capture, float32.
+TUNE_COMPILE_NOTE = ("measured 36 s on a 2-core CPU for the 60 s capture in forward mode; "
+                     "a warm compilation cache is faster")
 
 
 def register(subparsers) -> None:
@@ -162,13 +169,22 @@ def run(args) -> int:
     duration = scenario.simulation.duration if options.duration is None else options.duration
     print(f"tuning {len(space.names)} log gains ({', '.join(space.names)}) from "
           f"{n} start(s) on {n_ics} target initial state(s), {duration:g} s each; "
-          "compiling the gradient...", flush=True)
+          f"compiling the gradient ({TUNE_COMPILE_NOTE}) ...", flush=True)
+    clock = {"t0": time.perf_counter(), "first": None}
 
     def progress(k, m):
         live = np.isfinite(m["loss"])
         best = np.min(np.where(live, m["J"], np.inf))
+        now = time.perf_counter()
+        if clock["first"] is None:
+            clock["first"] = (k, now)  # compilation ends with the first iteration
+        k0, t1 = clock["first"]
+        left = options.iterations - 1 - k
+        eta = ("?" if k == k0 and left > 0 else
+               duration_words(left * (now - t1) / max(k - k0, 1)))
         print(f"  iteration {k:4d}  best J {best:.6g}  loss {np.nanmin(m['loss']):.6g}  "
-              f"pass fraction {np.max(m['pass_fraction']):.2f}", flush=True)
+              f"pass fraction {np.max(m['pass_fraction']):.2f}  elapsed "
+              f"{duration_words(now - clock['t0'])}  ETA {eta}", flush=True)
 
     result = tuner.run(starts, ics, progress)
     for msg in result.messages:

@@ -39,6 +39,19 @@ def grid_rows(res: GridResult) -> list[dict[str, Any]]:
 
 _REQ_NUMBER = {name: i + 1 for i, name in enumerate(REQUIREMENTS)}
 
+# Table 2's verdicts are for the paper's 60 s captures (Section 4).
+PAPER_DURATION_S = 60.0
+
+
+def agreement_caveat(res: GridResult) -> str | None:
+    """Why the agreement count with Table 2 means nothing for this run (None: it does)."""
+    d = res.run.result.duration
+    if abs(d - PAPER_DURATION_S) < 1e-9:
+        return None
+    return (f"not comparable: Table 2's verdicts are for {PAPER_DURATION_S:g} s captures and "
+            f"this run is {d:g} s (requirement 5 needs 1 and 4 held for the last "
+            f"seconds of the capture, so a shorter run judges a different requirement)")
+
 
 def _failed(ev: Evaluation, i: int) -> str:
     if ev.diverged[i]:
@@ -71,7 +84,10 @@ def grid_markdown(res: GridResult, scenario_note: str = "") -> str:
                "2 distance, 3 base motion, 4 target motion, 5 hold). Bold: the best set "
                "(smallest Eq. 15 J among those that pass).")
     agree = res.agreement()
-    if agree is not None:
+    caveat = agreement_caveat(res)
+    if agree is not None and caveat:
+        out += ["", f"Agreement with the paper: {caveat}."]
+    elif agree is not None:
         out.append("")
         out.append("paper: Table 2's Result; * marks a cell whose symbol was lost or garbled "
                    "in the paper's extraction and is read as a pass.")
@@ -113,6 +129,7 @@ def write_grid_outputs(res: GridResult, scenario: Scenario, out_dir: str | Path)
         "best": None if best is None else {"set": best + 1, "J": float(ev.J[best]),
                                            "gains": res.grid.row(best)},
         "agreement": res.agreement(),
+        "agreement_caveat": agreement_caveat(res),
         "key": res.run.key,
         "chunks": {"n": res.run.layout.n_chunks, "size": res.run.layout.size,
                    "computed": computed, "wall_s": res.run.chunk_wall_s},
