@@ -36,15 +36,24 @@ def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
             value = _as_tuple(value, name)
         elif hint in (float, "float") or str(hint) in ("float", "float | None"):
             if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ScenarioError(f"{name} = {value!r} is out of range: allowed a number")
+                raise ScenarioError(f"{name} = {value!r} has the wrong type: expected a "
+                                    f"number (float), got {_type_name(value)}")
             value = float(value)
         kwargs[key] = value
     return cls(**kwargs)
 
 
+def _type_name(value: Any) -> str:
+    """A TOML value's type in TOML's words."""
+    names = {bool: "a boolean", str: "a string", int: "an integer", float: "a float",
+             list: "an array", dict: "a table"}
+    return names.get(type(value), type(value).__name__)
+
+
 def _as_tuple(value: Any, name: str) -> tuple:
     if not isinstance(value, list):
-        raise ScenarioError(f"{name} = {value!r} is out of range: allowed an array")
+        raise ScenarioError(f"{name} = {value!r} has the wrong type: expected an array, "
+                            f"got {_type_name(value)}")
     return tuple(_as_tuple(v, name) if isinstance(v, list) else
                  (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
                  for v in value)
@@ -122,27 +131,166 @@ def _toml_value(v: Any) -> str:
     return str(v)
 
 
-def scenario_to_toml(s: Scenario) -> str:
-    """The scenario as a TOML file that `load_scenario` reads back to the same values.
+# ---------------------------------------------------------------------------------------
+# The commented scenario file
 
-    Derived defaults left at None (link centres of mass, plate thickness, target side)
-    are omitted, so they stay derived when masses or inertias are edited.
+# Every key's unit, meaning and where its default comes from: the one table that the
+# comments of `scenario_to_toml` are made from. "choice" marks a value the paper leaves
+# open; the dataclass docstring in `scenario` (named in brackets) gives the reason.
+FIELD_DOCS: dict[str, tuple[str, str, str]] = {
+    "base.size": ("m", "edge of the cubic base", "paper, Section 2.1"),
+    "base.mass": ("kg", "base mass", "paper, Section 2.1"),
+    "base.inertia": ("kg m^2", "base inertia about z", "paper, Section 2.1"),
+    "arms.mount_points": ("m, base frame", "shoulder of each arm (one [x, y] per arm)",
+                          "choice: centres of the halves of the +x face [Arms]"),
+    "arms.joint_angles_deg": ("deg", "initial relative joint angles, first from the base x "
+                              "axis (one list per arm)",
+                              "choice: +-(60, -60, 0), last link along +x [Arms]"),
+    "arms.links.mass": ("kg", "link mass", "paper, Table 1"),
+    "arms.links.length": ("m", "link length", "paper, Table 1"),
+    "arms.links.inertia_about_joint": ("kg m^2", "link inertia about its joint",
+                                       "paper, Table 1"),
+    "arms.links.com_from_joint": ("m", "joint-to-centre-of-mass distance",
+                                  "derived: a uniform rod's own inertia m L^2 / 12 [Link]"),
+    "plate.height": ("m", "contact plate height", "paper, Section 2.1"),
+    "plate.mass": ("kg", "contact plate mass", "paper, Section 2.1"),
+    "plate.inertia": ("kg m^2", "contact plate inertia about z", "paper, Section 2.1"),
+    "plate.thickness": ("m", "contact plate thickness",
+                        "derived: sqrt(12 I / m - h^2) of a uniform rectangle [Plate]"),
+    "spring.rest_length": ("m", "end-effector spring rest length", "paper, Fig. 3"),
+    "spring.stiffness": ("N/m", "end-effector spring stiffness", "paper, Section 2.1"),
+    "spring.damping": ("N s/m", "end-effector spring damping", "paper, Section 2.1"),
+    "target.mass": ("kg", "target mass", "paper, Section 2.1"),
+    "target.inertia": ("kg m^2", "target inertia about z", "paper, Section 2.1"),
+    "target.side": ("m", "side of the target's square section",
+                    "derived: sqrt(6 I / m) of a uniform square [Target]"),
+    "target.initial_gap": ("m", "plate-to-target gap at t = 0",
+                           "choice: 'very close' of Section 4 [Target]"),
+    "target_motion.vx_cm_s": ("cm/s", "target initial velocity along x (negative: towards "
+                              "the base)", "paper, Section 4 (nominal case)"),
+    "target_motion.vy_cm_s": ("cm/s", "target initial velocity along y",
+                              "paper, Section 4 (nominal case)"),
+    "target_motion.rate_deg_s": ("deg/s", "target initial spin rate",
+                                 "paper, Section 4 (nominal case)"),
+    "contact.law": ("-", "contact law: \"penalty\" (k d^e in JAX) or \"mjx\" (MuJoCo soft "
+                    "contact)", "choice: the Adams IMPACT form [Contact]"),
+    "contact.stiffness": ("N/m^exponent", "penalty law stiffness k",
+                          "choice: 0.2 mm carries 3 N [Contact]"),
+    "contact.exponent": ("-", "penalty law exponent e", "choice: Hertz-like 1.5 [Contact]"),
+    "contact.damping": ("N s/m", "penalty law damping at full depth",
+                        "choice: a weakly lossy impact [Contact]"),
+    "contact.damping_depth": ("m", "penetration over which the damping ramps in",
+                              "choice [Contact]"),
+    "contact.friction": ("-", "Coulomb friction coefficient",
+                         "choice: none, as Adams without one [Contact]"),
+    "contact.friction_velocity": ("m/s", "tanh smoothing velocity of friction",
+                                  "choice [Contact]"),
+    "contact.solref": ("s, -", "MuJoCo solref (time constant, damping ratio), law \"mjx\"",
+                       "choice: ten steps [Contact]"),
+    "contact.solimp": ("-, -, m", "MuJoCo solimp, law \"mjx\"", "MuJoCo's default"),
+    "contact.solver_iterations": ("-", "MJX constraint-solver iterations, law \"mjx\"",
+                                  "choice: fixed so gradients work [Contact]"),
+    "base_pd.kp_T": ("s^-2", "base PD position gain K_pT (Eq. 8)",
+                     "choice: calibrated on Table 2 [BasePD]"),
+    "base_pd.kp_R": ("s^-2", "base PD attitude gain K_pR (Eq. 8)",
+                     "choice: calibrated on Table 2 [BasePD]"),
+    "base_pd.kd_T": ("s^-1", "base PD velocity gain K_dT (Eq. 8)",
+                     "choice: critically damped [BasePD]"),
+    "base_pd.kd_R": ("s^-1", "base PD rate gain K_dR (Eq. 8)",
+                     "choice: critically damped [BasePD]"),
+    "impedance.m_T": ("kg", "translational virtual mass (Eq. 4)", "paper, Table 2 row 1:50:0.05"),
+    "impedance.c_T": ("N s/m", "translational damping (Eq. 4)", "paper, Table 2 row 1:50:0.05"),
+    "impedance.k_T": ("N/m", "translational stiffness (Eq. 4)", "paper, Table 2 row 1:50:0.05"),
+    "impedance.m_R": ("kg m^2", "rotational virtual inertia (Eq. 4)",
+                      "paper, Table 2 row 1:50:0.05"),
+    "impedance.c_R": ("N m s/rad", "rotational damping (Eq. 4)",
+                      "paper, Table 2 row 1:50:0.05"),
+    "impedance.k_R": ("N m/rad", "rotational stiffness (Eq. 4)",
+                      "paper, Table 2 row 1:50:0.05"),
+    "controller.variant": ("-", "\"paper\" (Eqs. 6, 9, 11-13 as printed) or "
+                           "\"reaction_aware\"", "paper [Controller]"),
+    "controller.pinv_damping": ("kg m", "damped pseudo-inverse lambda",
+                                "choice: regular solution unchanged to 1e-10 [Controller]"),
+    "controller.period_steps": ("steps", "physics steps per controller update",
+                                "choice: every step [Controller]"),
+    "controller.base_thrusters": ("-", "base under PD control (false: free-floating base)",
+                                  "paper, Section 3.1"),
+    "simulation.dt": ("s", "time step", "choice: convergence study [Simulation]"),
+    "simulation.duration": ("s", "simulated time of a capture", "paper, Section 4"),
+    "simulation.chunk_steps": ("steps", "steps per jitted chunk (memory bound)",
+                               "choice [Simulation]"),
+    "simulation.log_every": ("steps", "steps between logged samples (figures)",
+                             "choice: 0.1 s at 2 ms [Simulation]"),
+    "requirements.max_contact_force": ("N", "requirement 1: final contact force at most",
+                                       "paper, Section 4.1"),
+    "requirements.distance_tolerance": ("m", "requirement 2: plate-target gap at most",
+                                        "paper, Section 4.1"),
+    "requirements.max_base_displacement": ("m", "requirement 3: base displacement at most",
+                                           "paper, Section 4.1"),
+    "requirements.max_base_attitude_deg": ("deg", "requirement 3: base attitude at most",
+                                           "paper, Section 4.1"),
+    "requirements.max_target_speed_cm_s": ("cm/s", "requirement 4: final target speed at "
+                                           "most", "paper, Section 4.1"),
+    "requirements.max_target_rate_deg_s": ("deg/s", "requirement 4: final target rate at "
+                                           "most", "paper, Section 4.1"),
+    "requirements.hold_time": ("s", "requirement 5: 1 and 4 held for at least",
+                               "paper, Section 4.1"),
+    "cost.reference_scales": ("m, rad, N, N m, N m, m/s, rad/s",
+                              "Eq. 15 P_i1 = 1 / scale for e_T, e_R, u_T, u_R, u_J, e_Tt, "
+                              "e_Rt", "choice: Section 4.1 thresholds and holding "
+                              "actions [CostWeights]"),
+    "cost.relevance": ("-", "Eq. 15 relevance weights P_i2 for e_T, e_R, u_T, u_R, u_J, "
+                       "e_Tt, e_Rt", "paper, Section 4.2.1 (Eq. 15)"),
+}
+
+# Values that are derived when left unset, and the property that gives the derived one.
+_DERIVED = {"arms.links.com_from_joint": "com_distance", "plate.thickness": "plate_thickness",
+            "target.side": "target_side"}
+
+
+def _comment(key: str) -> str:
+    unit, meaning, source = FIELD_DOCS[key]
+    return f"# {meaning} [{unit}]; {source}"
+
+
+def _key_lines(key: str, name: str, value: Any, owner: Any) -> list[str]:
+    """One key as TOML, with its comment; an unset derived value as a commented line."""
+    lines = [_comment(key)]
+    if value is None:
+        derived = getattr(owner, _DERIVED[key])
+        lines.append(f"# {name} = {_toml_value(float(derived))}  "
+                     "# unset: derived from the values above; uncomment to fix it")
+    else:
+        lines.append(f"{name} = {_toml_value(value)}")
+    return lines
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """The scenario as a commented TOML file that `load_scenario` reads back unchanged.
+
+    Every key is written, each after a comment giving its meaning, unit and where its
+    default comes from (`FIELD_DOCS`). A derived value left unset (link centre of mass,
+    plate thickness, target side) is written as a commented-out line showing the value it
+    currently derives to: read back, it stays unset, so it keeps following the masses and
+    inertias it derives from; uncommenting the line fixes it.
     """
-    lines = []
+    lines = ["# diffcapture scenario: every key, with [unit]; where its default comes from.",
+             "# 'choice' marks a value the paper leaves open; the docstring of the named",
+             "# class in diffcapture/scenario.py gives the reason. Read it back with",
+             "# --scenario FILE.", ""]
     for section in dataclasses.fields(s):
         value = getattr(s, section.name)
         lines.append(f"[{section.name}]")
         for f_ in dataclasses.fields(value):
-            v = getattr(value, f_.name)
-            if v is None or f_.name == "links":
+            if f_.name == "links":
                 continue
-            lines.append(f"{f_.name} = {_toml_value(v)}")
+            lines += _key_lines(f"{section.name}.{f_.name}", f_.name,
+                                getattr(value, f_.name), value)
         if section.name == "arms":
-            for link in value.links:
-                lines.append("[[arms.links]]")
+            for i, link in enumerate(value.links):
+                lines += ["", f"[[arms.links]]  # link {i + 1}, from the shoulder"]
                 for f_ in dataclasses.fields(link):
-                    v = getattr(link, f_.name)
-                    if v is not None:
-                        lines.append(f"{f_.name} = {_toml_value(v)}")
+                    lines += _key_lines(f"arms.links.{f_.name}", f_.name,
+                                        getattr(link, f_.name), link)
         lines.append("")
     return "\n".join(lines)
