@@ -123,13 +123,24 @@ def test_sketch_draws_each_instant_in_its_own_panel(bundle, log):
     poses = scene.system_poses(bundle, t0, q0)
     fig = scene.plot_system_sketch(bundle, poses, [0.0, 1.0, 2.0])
     visible = [ax for ax in fig.get_axes() if ax.get_visible()]
-    assert [ax.get_title() for ax in visible] == ["t = 0.0 s", "t = 1.0 s", "t = 2.0 s"]
+    assert [ax.get_title() for ax in visible] == ["t = 0.0 s", "t = 1.0 s", "t = 2.0 s",
+                                                   "arm 1 end-effector, t = 0.0 s (detail)"]
     assert "Fig. 5." in fig.get_suptitle()
     assert all(ax.get_xlabel() == "x (m)" for ax in visible)
     assert visible[0].get_ylabel() == "y (m)"
-    # Base, target, plates and arms are drawn: 2 patches and 2 + 2 + 2 + 1 + 1 lines.
-    assert len(visible[0].patches) == 2
+    # Base, target, the target's velocity and spin arrows: 4 patches; arms, springs,
+    # plates, target axis and trail: 2 + 2 + 2 + 1 + 1 lines.
+    assert len(visible[0].patches) == 4
     assert len(visible[0].get_lines()) == 8
+    texts = [t.get_text() for t in visible[0].texts]
+    assert any(t.startswith("v = ") and t.endswith(" cm/s") for t in texts)
+    assert any(t.startswith("\u03c9 = ") for t in texts)
+    # The detail panel draws the plates to scale (rectangles) in a window under 1 m wide,
+    # where a 0.1 m plate is more than a tenth of the panel.
+    detail = visible[-1]
+    assert len(detail.patches) == 2 + bundle.scenario.arms.n_arms
+    lo, hi = detail.get_xlim()
+    assert hi - lo < 1.0 and bundle.scenario.plate.height / (hi - lo) > 0.1
 
 
 def test_gif_has_the_expected_frames_and_they_move(bundle, log, tmp_path):
@@ -146,3 +157,46 @@ def test_gif_has_the_expected_frames_and_they_move(bundle, log, tmp_path):
         last = np.asarray(im.convert("RGB"))
     assert first.shape == last.shape and first.shape[0] > 200
     assert np.mean(np.any(first != last, axis=-1)) > 1e-3  # the system (and cursor) moved
+
+
+def test_actuator_and_plate_spring_figures(bundle, log):
+    from diffcapture.plots.actuators import plot_actuators, plot_plate_springs
+
+    time, qpos, _ = log
+    lay = bundle.layout
+    ctrl = np.zeros((T, bundle.mj_model.nu))
+    ctrl[:, lay.base_actuators[0]] = 30.0 * np.exp(-time)
+    ctrl[:, lay.joint_actuators[0, 0]] = -20.0 * np.exp(-time)
+    fig = plot_actuators(bundle, time, ctrl, limits={"base_force_x": 50.0})
+    axes = fig.get_axes()
+    assert len(axes) == 2 + bundle.scenario.arms.n_arms
+    assert [ax.get_ylabel() for ax in axes] == ["force (N)", "torque (N m)"] + [
+        "torque (N m)"] * bundle.scenario.arms.n_arms
+    # The force panel: x, y, the zero line, and the +-50 N limit of the hook.
+    ys = sorted({round(float(line.get_ydata()[0]), 6) for line in axes[0].get_lines()
+                 if len(line.get_ydata()) == 2})
+    assert ys == [-50.0, 0.0, 50.0]
+    np.testing.assert_array_equal(axes[2].get_lines()[0].get_ydata(),
+                                  ctrl[:, lay.joint_actuators[0, 0]])
+    q = qpos.copy()
+    q[:, lay.plate_dofs[0]] = -1e-3 * np.exp(-time)  # 1 mm compressed, relaxing
+    fig = plot_plate_springs(bundle, time, q)
+    ax = fig.get_axes()[0]
+    np.testing.assert_allclose(ax.get_lines()[0].get_ydata(), 1.0 * np.exp(-time),
+                               rtol=1e-12)  # mm, positive when compressed
+    assert ax.get_ylabel() == "spring compression (mm)"
+
+
+@pytest.mark.parametrize("kind", ["contact_force", "base_attitude"])
+def test_legends_sit_outside_the_data(bundle, scenario, log, kind):
+    time, qpos, signals = log
+    if kind == "contact_force":
+        fig = timeseries.plot_contact_forces(time, signals, scenario)
+    else:
+        fig = timeseries.plot_base_attitude(time, qpos[:, bundle.layout.base_dofs[2]], scenario)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    ax = fig.get_axes()[0]
+    legend = ax.get_legend().get_window_extent(renderer)
+    assert legend.x0 >= ax.get_window_extent(renderer).x1  # right of the plotting area

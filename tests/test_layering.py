@@ -23,9 +23,11 @@ LAYERS = (
     "requirements", "cost", "evaluation",
     "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal",
     # host side: figures and files
-    "plots", "plots.style", "plots.timeseries", "plots.scene", "plots.capture",
+    "plots", "plots.style", "plots.timeseries", "plots.actuators", "plots.scene",
+    "plots.capture",
     "plots.maps", "plots.tuning",
-    "reports", "reports.common", "reports.sweeps", "reports.nominal", "reports.tuning",
+    "reports", "reports.common", "reports.trajectory", "reports.sweeps", "reports.nominal",
+    "reports.tuning",
     # the command line
     "cli.common", "cli.nominal", "cli.grid", "cli.range", "cli.tune", "cli.scenario",
     "cli.export_mjcf", "cli", "cli.__main__",

@@ -20,7 +20,7 @@ from diffcapture.reports import nominal as nominal_files  # noqa: E402
 from diffcapture.control import make_gains  # noqa: E402
 from diffcapture.cost import COST_TERMS  # noqa: E402
 from diffcapture.plots.style import ANIMATION_FILE, FIGURE_NAMES, figure_file  # noqa: E402
-from diffcapture.requirements import REQUIREMENTS  # noqa: E402
+from diffcapture.requirements import MARGIN_DEFINITIONS, REQUIREMENTS  # noqa: E402
 from diffcapture.signals import SIGNAL_INDEX, SIGNALS  # noqa: E402
 from diffcapture.errors import ScenarioError  # noqa: E402
 from diffcapture.scenario_io import scenario_to_dict  # noqa: E402
@@ -200,19 +200,74 @@ def test_summary_records_verdicts_costs_scenario_and_run(run, scenario):
 
 def test_trajectory_holds_every_signal_sampled_to_the_end(run, scenario, bundle):
     z = np.load(run[0] / nominal_files.TRAJECTORY_FILE)
-    n = round(DURATION / (LOG_EVERY * scenario.simulation.dt))
+    n = round(DURATION / (LOG_EVERY * scenario.simulation.dt)) + 1  # and the t = 0 row
     for name in SIGNALS:
         assert z[name].shape == (n,), name
     np.testing.assert_allclose(z["time"], LOG_EVERY * scenario.simulation.dt
-                               * np.arange(1, n + 1), rtol=0, atol=1e-9)
+                               * np.arange(n), rtol=0, atol=1e-9)
     assert z["qpos"].shape == (n, bundle.mj_model.nq)
     assert z["ctrl"].shape == (n, bundle.mj_model.nu)
-    np.testing.assert_allclose(z["signal_time"], z["time"] - scenario.simulation.dt, atol=1e-12)
+    assert z["signal_time"][0] == 0.0
+    np.testing.assert_allclose(z["signal_time"][1:], z["time"][1:] - scenario.simulation.dt,
+                               atol=1e-12)
     # Signals are taken one step before the logged Q: the base displacement from qpos
     # agrees to within one step of base motion (< 5 cm/s * 2 ms).
     bx, by, _ = bundle.layout.base_dofs
     disp = np.hypot(z["qpos"][:, bx], z["qpos"][:, by])
     np.testing.assert_allclose(z["base_displacement"], disp, rtol=0, atol=1e-4)
+
+
+def test_trajectory_names_its_columns_and_starts_at_t0(run, scenario, bundle):
+    z = np.load(run[0] / nominal_files.TRAJECTORY_FILE)
+    m = bundle.mj_model
+    assert list(z["qpos_names"]) == [m.joint(j).name for j in range(m.njnt)]
+    assert list(z["ctrl_names"]) == [m.actuator(a).name for a in range(m.nu)]
+    lay = bundle.layout
+    units = list(z["qpos_units"])
+    assert [units[i] for i in lay.base_dofs] == ["m", "m", "rad"]
+    assert all(units[i] == "m" for i in lay.plate_dofs)
+    ctrl_units = list(z["ctrl_units"])
+    assert [ctrl_units[a] for a in lay.base_actuators] == ["N", "N", "N m"]
+    assert all(ctrl_units[a] == "N m" for a in lay.joint_actuators.ravel())
+    assert list(z["signal_names"]) == list(SIGNALS)
+    assert dict(zip(z["signal_names"], z["signal_units"]))["target_speed"] == "m/s"
+    # Row 0 is the initial state the scenario fixes: Q = 0, zero command, the target's
+    # initial speed and rate, the plates initial_gap away with no force (exact values).
+    assert z["time"][0] == 0.0 and not z["qpos"][0].any() and not z["ctrl"][0].any()
+    tm = scenario.target_motion
+    assert z["target_speed"][0] == pytest.approx(abs(tm.vx_cm_s) / 100, rel=1e-6)  # float32
+    assert z["target_rate"][0] == pytest.approx(math.radians(tm.rate_deg_s), rel=1e-6)
+    assert z["contact_force_arm1"][0] == 0.0
+    assert z["gap_arm1"][0] == pytest.approx(scenario.target.initial_gap, rel=1e-6)
+    q0 = z["qvel_initial"]
+    assert list(q0[lay.target_dofs]) == pytest.approx(
+        [tm.vx_cm_s / 100, tm.vy_cm_s / 100, math.radians(tm.rate_deg_s)], rel=1e-12)
+    assert z["qvel_final"].shape == (bundle.nv,) and np.isfinite(z["qvel_final"]).all()
+
+
+def test_summary_and_readme_explain_themselves(run, scenario):
+    out, summary, _ = run
+    for name, req in summary["requirements"].items():
+        assert req["margin_definition"] == MARGIN_DEFINITIONS[name]
+    forces = summary["requirements"]["contact_force"]["measured"]["final_contact_force_N"]
+    assert set(forces) == {"arm1", "arm2"}
+    assert "arm 1" in summary["requirements"]["contact_force"]["value"]
+    assert set(summary["contact_lost_at_s"]) == {"arm1", "arm2"}
+    coeff = summary["cost"]["coefficients"]
+    assert list(coeff) == list(COST_TERMS)
+    for j, t in enumerate(COST_TERMS):
+        c = coeff[t]
+        assert c["reference_scale"] == scenario.cost.reference_scales[j]
+        assert c["P_i2"] == scenario.cost.relevance[j] and c["unit"]
+        assert c["weighted"] == pytest.approx(c["P_i"] * c["value"], rel=1e-12)
+    # J is the sum of the weighted terms (float64 sums of 7 terms: rounding ~1e-15).
+    assert sum(c["weighted"] for c in coeff.values()) == pytest.approx(summary["cost"]["J"],
+                                                                      rel=1e-9)
+    readme = (out / "README.md").read_text()
+    for path in out.iterdir():
+        if path.name != "README.md":
+            assert f"`{path.name}`" in readme, path.name
+    assert (out / "actuators.png").exists() and (out / "plate_springs.png").exists()
 
 
 def test_verdicts_recomputed_from_trajectory_agree_with_summary(run, scenario):
@@ -240,8 +295,8 @@ def test_verdicts_recomputed_from_trajectory_agree_with_summary(run, scenario):
     assert -1e-12 <= margin["base_motion"] - ref["base_motion"] <= base_step + 1e-12
     # Instants known to one log interval.
     assert 0 <= margin["hold"] - ref["hold"] <= interval / r.hold_time + 1e-9
-    assert np.array_equal(np.isnan(ev.contact_lost_at[0]),
-                          np.isnan(np.array(summary["contact_lost_at_s"], float)))
+    lost = [summary["contact_lost_at_s"][f"arm{k + 1}"] for k in range(2)]
+    assert np.array_equal(np.isnan(ev.contact_lost_at[0]), np.isnan(np.array(lost, float)))
 
 
 def nominal_scenario(scenario):

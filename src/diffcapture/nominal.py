@@ -68,23 +68,26 @@ def requirement_rows(result: RolloutResult, ev: Evaluation, scenario: Scenario,
     rate = math.degrees(float(acc["final"][i, SIGNAL_INDEX["target_rate"]]))
     hold = float(ev.hold_from[i])
     held = result.duration - hold if math.isfinite(hold) else 0.0
+    arms = [f"arm{k + 1}" for k in range(n)]
+    per_arm = lambda xs: dict(zip(arms, xs))  # noqa: E731
     values = {
-        "contact_force": ("final force " + ", ".join(f"{f:.3g}" for f in final_force) + " N",
-                          f"<= {r.max_contact_force:g} N",
-                          {"final_contact_force_N": final_force}),
-        "distance": ("largest gap " + ", ".join(f"{1000 * g:.3g}" for g in max_gap) + " mm",
-                     f"<= {1000 * r.distance_tolerance:g} mm", {"largest_gap_m": max_gap}),
-        "base_motion": (f"peak {100 * disp:.3g} cm, {att:.3g} deg",
+        "contact_force": ("final force " + ", ".join(
+            f"arm {k + 1} {f:.3g} N" for k, f in enumerate(final_force)),
+            f"<= {r.max_contact_force:g} N", {"final_contact_force_N": per_arm(final_force)}),
+        "distance": ("largest gap " + ", ".join(
+            f"arm {k + 1} {1000 * g:.3g} mm" for k, g in enumerate(max_gap)),
+            f"<= {1000 * r.distance_tolerance:g} mm", {"largest_gap_m": per_arm(max_gap)}),
+        "base_motion": (f"peak displacement {100 * disp:.3g} cm, attitude {att:.3g} deg",
                         f"<= {100 * r.max_base_displacement:g} cm, "
                         f"{r.max_base_attitude_deg:g} deg",
                         {"peak_base_displacement_m": disp, "peak_base_attitude_deg": att}),
-        "target_motion": (f"final {speed:.3g} cm/s, {rate:.3g} deg/s",
+        "target_motion": (f"final speed {speed:.3g} cm/s, rate {rate:.3g} deg/s",
                           f"<= {r.max_target_speed_cm_s:g} cm/s, "
                           f"{r.max_target_rate_deg_s:g} deg/s",
                           {"final_target_speed_cm_s": speed, "final_target_rate_deg_s": rate}),
         "hold": ((f"1 and 4 held {held:.3g} s (from {hold:.3g} s)" if math.isfinite(hold)
                   else "1 and 4 not met at the end"), f">= {r.hold_time:g} s",
-                 {"held_s": held}),
+                 {"held_s": held, "hold_from_s": hold}),
     }
     rows = []
     for name in REQUIREMENTS:

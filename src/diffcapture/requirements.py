@@ -35,6 +35,23 @@ from diffcapture.scenario import Scenario
 
 REQUIREMENTS = ("contact_force", "distance", "base_motion", "target_motion", "hold")
 
+# What each signed margin of `requirement_margins` is, in words (for reports): > 0 met
+# with that fraction of its threshold to spare, < 0 violated by that fraction.
+MARGIN_DEFINITIONS = {
+    "contact_force": "(max_contact_force - final contact force) / max_contact_force, "
+                     "the worse arm",
+    "distance": "(distance_tolerance - largest plate-target gap over the manoeuvre) / "
+                "distance_tolerance, the worse arm",
+    "base_motion": "the smaller of (max_base_displacement - peak base displacement) / "
+                   "max_base_displacement and (max_base_attitude_deg - peak base "
+                   "attitude) / max_base_attitude_deg",
+    "target_motion": "the smaller of (max_target_speed_cm_s - final target speed) / "
+                     "max_target_speed_cm_s and (max_target_rate_deg_s - final target "
+                     "rate) / max_target_rate_deg_s",
+    "hold": "(duration - hold_from - hold_time) / hold_time, hold_from being the first "
+            "instant from which requirements 1 and 4 hold to the end",
+}
+
 _FORCES = [SIGNAL_INDEX["contact_force_arm1"], SIGNAL_INDEX["contact_force_arm2"]]
 _GAPS = [SIGNAL_INDEX["gap_arm1"], SIGNAL_INDEX["gap_arm2"]]
 _SPEED, _RATE = SIGNAL_INDEX["target_speed"], SIGNAL_INDEX["target_rate"]

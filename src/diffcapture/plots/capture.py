@@ -8,22 +8,25 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from diffcapture.mjcf import ModelBundle
+from diffcapture.plots.actuators import plot_actuators, plot_plate_springs
 from diffcapture.plots.scene import (plot_system_sketch, sketch_instants, system_poses,
                                      with_initial_pose, write_capture_animation)
-from diffcapture.plots.style import ANIMATION_FILE, FIGURE_NAMES, figure_file
+from diffcapture.plots.style import ANIMATION_FILE, EXTRA_FIGURES, FIGURE_NAMES, figure_file
 from diffcapture.plots.timeseries import (plot_base_attitude, plot_base_displacement,
                                           plot_contact_forces, plot_target_rate,
                                           plot_target_speed)
 
 
 def write_figures(out: str | Path, bundle: ModelBundle, time: np.ndarray, qpos: np.ndarray,
-                  signals: Mapping[str, np.ndarray], *,
+                  signals: Mapping[str, np.ndarray], *, ctrl: np.ndarray | None = None,
                   contact_lost_at: Sequence[float] | None = None,
                   hold_from: float | None = None, case: str = "nominal case",
                   first_figure: int = 5, animation: bool = True, fps: int = 10) -> list[Path]:
-    """Figs. 5-10 as PNG (and the GIF) in `out`; returns the paths written.
+    """Figs. 5-10 as PNG (and the GIF), the plate-spring figure and, given `ctrl`, the
+    actuator figure in `out`; returns the paths written.
 
-    `time` (T,), `qpos` (T, nq) and `signals` (name -> (T,)) are one environment's log.
+    `time` (T,), `qpos` (T, nq), `signals` (name -> (T,)) and `ctrl` (T, nu) are one
+    environment's log, best from t = 0 (`reports.trajectory.log_from_t0`).
     `first_figure` is the paper's number of the sketch (5 nominal, 11 worst case).
     """
     out = Path(out)
@@ -56,6 +59,14 @@ def write_figures(out: str | Path, bundle: ModelBundle, time: np.ndarray, qpos: 
         path = out / figure_file(n + offset, name)
         fig.savefig(path)
         written.append(path)
+    extra = {"plate_springs": plot_plate_springs(bundle, time, qpos, case=case)}
+    if ctrl is not None:
+        extra["actuators"] = plot_actuators(bundle, time, ctrl, case=case)
+    for name in EXTRA_FIGURES:
+        if name in extra:
+            path = out / f"{name}.png"
+            extra[name].savefig(path)
+            written.append(path)
     if animation:
         path = out / ANIMATION_FILE
         write_capture_animation(bundle, poses, time, signals, path, fps=fps)

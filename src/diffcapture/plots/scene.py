@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.patches import Polygon
+from matplotlib.patches import FancyArrowPatch, Polygon
 
 from diffcapture.mjcf import ModelBundle
 from diffcapture.plots.style import ARM_COLOURS, BASE_COLOUR, TARGET_COLOUR, THRESHOLD_COLOUR
@@ -104,7 +104,8 @@ def _rectangle(centre, angle, half_x, half_y) -> np.ndarray:
 class _SystemArtist:
     """The artists that draw one instant of the system on an axes, updatable in place."""
 
-    def __init__(self, ax, scenario: Scenario, *, alpha: float = 1.0):
+    def __init__(self, ax, scenario: Scenario, *, alpha: float = 1.0,
+                 plate_width: float | None = 4.0):
         self.s = scenario
         self.base = Polygon(np.zeros((4, 2)), closed=True, fc=BASE_COLOUR, ec="0.2",
                             alpha=alpha, lw=1.0)
@@ -119,8 +120,17 @@ class _SystemArtist:
                                 alpha=alpha)[0] for k in range(n_arms)]
         # A plate is 1 cm thick on a picture metres wide: drawn as a thick segment of its
         # height along its face, so it stays visible at any scale.
-        self.plates = [ax.plot([], [], "-", color="goldenrod", lw=4.0, solid_capstyle="butt",
-                               alpha=alpha)[0] for _ in range(n_arms)]
+        # plate_width None: drawn to scale as a rectangle (for a zoomed view).
+        self.to_scale = plate_width is None
+        if self.to_scale:
+            self.plates = [Polygon(np.zeros((4, 2)), closed=True, fc="goldenrod", ec="0.2",
+                                   lw=0.6, alpha=alpha) for _ in range(n_arms)]
+            for p in self.plates:
+                ax.add_patch(p)
+        else:
+            self.plates = [ax.plot([], [], "-", color="goldenrod", lw=plate_width,
+                                   solid_capstyle="butt", alpha=alpha)[0]
+                           for _ in range(n_arms)]
         # The target's body axis shows its spin.
         self.target_axis = ax.plot([], [], "-", color="darkred", lw=1.0, alpha=alpha)[0]
 
@@ -142,6 +152,9 @@ class _SystemArtist:
             self.springs[k].set_data([pts[-1, 0], plate[0]], [pts[-1, 1], plate[1]])
             a = poses.plate_angle[i, k]
             h = s.plate.height / 2
+            if self.to_scale:
+                self.plates[k].set_xy(_rectangle(plate, a, s.plate.plate_thickness / 2, h))
+                continue
             self.plates[k].set_data([plate[0] + h * math.sin(a), plate[0] - h * math.sin(a)],
                                     [plate[1] - h * math.cos(a), plate[1] + h * math.cos(a)])
         return [self.base, self.target, self.target_axis, *self.arms, *self.springs,
@@ -167,6 +180,44 @@ def _scene_limits(poses: SystemPoses, s: Scenario, margin: float = 0.3):
     return (lo[0], hi[0]), (lo[1], hi[1])
 
 
+def target_velocity(poses: SystemPoses) -> tuple[np.ndarray, np.ndarray]:
+    """The target's velocity (T, 2) m/s and spin rate (T,) rad/s from its logged poses
+    (central differences, one-sided at the ends): for drawing, not for judging."""
+    t = poses.time
+    if len(t) < 2:
+        return np.zeros((len(t), 2)), np.zeros(len(t))
+    v = np.gradient(poses.target_xy, t, axis=0)
+    w = np.gradient(np.unwrap(poses.target_angle), t)
+    return v, w
+
+
+def _motion_arrows(ax, poses: SystemPoses, i: int, scenario: Scenario,
+                   velocity: np.ndarray, rate: np.ndarray) -> None:
+    """The target's velocity as an arrow from its centre (1 m per 2 cm/s, so the nominal
+    5 cm/s is 2.5 m long) and its spin as a curved arrow round the centre."""
+    c = poses.target_xy[i]
+    v = velocity[i]
+    speed = float(np.hypot(*v))
+    scale = 50.0  # m of arrow per m/s
+    if speed > 1e-6:
+        ax.add_patch(FancyArrowPatch(c, c + scale * v, arrowstyle="-|>", mutation_scale=10,
+                                     color="darkred", lw=1.2, zorder=4))
+        ax.annotate(f"v = {100 * speed:.2f} cm/s", c + scale * v, xytext=(0, 4),
+                    textcoords="offset points", fontsize=7, color="darkred", ha="center")
+    w = float(rate[i])
+    if abs(w) > 1e-9:
+        r = 0.25 * scenario.target.target_side
+        a0 = poses.target_angle[i] + 0.3
+        a1 = a0 + math.copysign(1.6, w)
+        p0 = c + r * np.array([math.cos(a0), math.sin(a0)])
+        p1 = c + r * np.array([math.cos(a1), math.sin(a1)])
+        ax.add_patch(FancyArrowPatch(p0, p1, connectionstyle=f"arc3,rad={0.45 * np.sign(w)}",
+                                     arrowstyle="-|>", mutation_scale=9, color="darkred",
+                                     lw=1.0, zorder=4))
+        ax.annotate(f"ω = {math.degrees(w):.2f} deg/s", c, xytext=(0, -14),
+                    textcoords="offset points", fontsize=7, color="darkred", ha="center")
+
+
 def sketch_instants(duration: float, count: int = 6) -> np.ndarray:
     """Evenly spaced instants from 0 to the end of the manoeuvre for the Fig. 5 sketch."""
     return np.linspace(0.0, duration, count)
@@ -184,32 +235,54 @@ def plot_system_sketch(bundle: ModelBundle, poses: SystemPoses,
         instants = sketch_instants(float(poses.time[-1]))
     idx = sorted({int(np.argmin(np.abs(poses.time - t))) for t in instants})
     n = len(idx)
-    cols = min(n, 3)
-    rows = -(-n // cols)
+    panels = n + 1  # the instants, then a detail of arm 1's end-effector at t = 0
+    cols = min(panels, 4 if panels in (7, 8) else 3)
+    rows = -(-panels // cols)
     xlim, ylim = _scene_limits(poses, s)
     aspect = (ylim[1] - ylim[0]) / (xlim[1] - xlim[0])
-    fig = Figure(figsize=(4.2 * cols, 4.2 * cols * aspect * rows / cols + 1.0), dpi=110,
+    fig = Figure(figsize=(3.8 * cols, 3.8 * aspect * rows + 1.0), dpi=110,
                  layout="constrained")
-    axes = fig.subplots(rows, cols, squeeze=False, sharex=True, sharey=True)
-    for ax in axes.ravel()[n:]:
+    axes = fig.subplots(rows, cols, squeeze=False)
+    for ax in axes.ravel()[panels:]:
         ax.set_visible(False)
+    velocity, rate = target_velocity(poses)
     for ax, i in zip(axes.ravel(), idx):
         _SystemArtist(ax, s).update(poses, i)
-        # The plates' and target's path so far, faint, to show where the target drifts.
+        # The target's path so far, faint, to show where it drifts.
         ax.plot(poses.target_xy[: i + 1, 0], poses.target_xy[: i + 1, 1], "-",
                 color=TARGET_COLOUR, lw=0.8, alpha=0.6)
+        _motion_arrows(ax, poses, i, s, velocity, rate)
         ax.set_xlim(*xlim)
         ax.set_ylim(*ylim)
         ax.set_aspect("equal")
         ax.set_title(f"t = {poses.time[i]:.1f} s")
         ax.grid(True, lw=0.3, alpha=0.5)
-    for ax in axes[-1]:
         ax.set_xlabel("x (m)")
-    for ax in axes[:, 0]:
         ax.set_ylabel("y (m)")
-    axes[0, 0].legend(loc="upper left", fontsize=8)
+    # Plates (1 cm x 10 cm) and springs (20 cm) are too small at the scene's scale: one
+    # panel shows arm 1's end-effector at t = 0 at its own scale.
+    ax = axes.ravel()[n]
+    _SystemArtist(ax, s, plate_width=None).update(poses, idx[0])
+    tip = poses.arm_points[idx[0], 0, -1]
+    plate = poses.plate_xy[idx[0], 0]
+    centre = 0.5 * (tip + plate)
+    half = 0.6 * max(float(np.hypot(*(plate - tip))), s.plate.height) + 0.05
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal")
+    ax.set_title(f"arm 1 end-effector, t = {poses.time[idx[0]]:.1f} s (detail)", fontsize=9)
+    ax.annotate("spring", 0.5 * (tip + plate), xytext=(0, 8), textcoords="offset points",
+                fontsize=7, ha="center")
+    ax.annotate("plate", plate, xytext=(6, 16), textcoords="offset points", fontsize=7)
+    ax.annotate("target face", (plate[0] + s.plate.plate_thickness / 2
+                                + s.target.initial_gap, plate[1]), xytext=(6, -22),
+                textcoords="offset points", fontsize=7, color="darkred")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.set_xlabel("x (m)")
+    axes[0, 0].legend(loc="upper left", fontsize=7)
     fig.suptitle(f"Fig. {paper_figure}. Sketch of the system when Impedance+PD Control is "
-                 f"applied ({case})")
+                 f"applied ({case}); arrows: the target's velocity (1 m per 2 cm/s) and "
+                 "spin", fontsize=10)
     return fig
 
 
@@ -228,8 +301,9 @@ def write_capture_animation(bundle: ModelBundle, poses: SystemPoses,
                             dpi: int = 80) -> int:
     """Writes a GIF of the capture, every k-th logged pose; returns the number of frames.
 
-    Top: the system, with a caption giving time, contact forces and the target's speed
-    and rate (the signal sample nearest in time). Bottom: the target speed over the whole
+    Top: the system, under a caption giving time, contact forces and the target's speed
+    and rate (the signal sample nearest in time; with a log from t = 0, the first frame
+    shows the initial values). Bottom: the target speed over the whole
     manoeuvre with its requirement 4 threshold and a cursor at the frame's instant.
 
     Frames are blitted: the static parts (axes, ticks, the speed history) are rendered
@@ -249,21 +323,26 @@ def write_capture_animation(bundle: ModelBundle, poses: SystemPoses,
     width = 6.4
     scene_h = width * 0.86 * aspect
     strip_h = 1.6
-    fig = Figure(figsize=(width, scene_h + strip_h + 1.0), dpi=dpi)
+    caption_h = 0.75  # inches above the scene for the caption, clear of every body
+    height = scene_h + strip_h + 1.0 + caption_h
+    fig = Figure(figsize=(width, height), dpi=dpi)
     canvas = FigureCanvasAgg(fig)
     ax, ax_v = fig.subplots(2, 1, height_ratios=(scene_h, strip_h))
-    fig.subplots_adjust(left=0.11, right=0.97, bottom=0.08, top=0.95, hspace=0.35)
+    fig.subplots_adjust(left=0.11, right=0.97, bottom=0.08,
+                        top=1.0 - (caption_h + 0.3) / height, hspace=0.35)
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.grid(True, lw=0.3, alpha=0.5)
-    ax.set_title("Capture of the tumbling target (Impedance+PD Control)", fontsize=10)
+    fig.suptitle("Capture of the tumbling target (Impedance+PD Control)", fontsize=10,
+                 y=1.0 - 0.05 / height, va="top")
     artist = _SystemArtist(ax, s)
     trail = ax.plot([], [], "-", color=TARGET_COLOUR, lw=0.8, alpha=0.6)[0]
-    caption = ax.text(0.01, 0.99, "", transform=ax.transAxes, va="top", ha="left",
-                      fontsize=8, family="monospace")
+    # Above the scene's axes, so it never runs into the target as it drifts.
+    caption = fig.text(0.11, 1.0 - 0.3 / height, "", va="top", ha="left", fontsize=8,
+                       family="monospace")
     ax.legend(loc="lower left", fontsize=8)
     sig_time = np.asarray(signals_time)
     speed = 100.0 * np.asarray(signals["target_speed"])
@@ -298,7 +377,7 @@ def write_capture_animation(bundle: ModelBundle, poses: SystemPoses,
                      f"|w_t| = {math.degrees(signals['target_rate'][j]):6.3f} deg/s")
         caption.set_text(text)
         for a in moving:
-            a.axes.draw_artist(a)
+            (a.axes or fig).draw_artist(a)
         w, h = canvas.get_width_height()
         images.append(Image.frombuffer("RGBA", (w, h), bytes(canvas.buffer_rgba()),
                                        "raw", "RGBA", 0, 1).convert("RGB"))

@@ -22,11 +22,28 @@ MARKER_COLOUR = "0.35"
 FIGURE_NAMES = ("sketch", "contact_force", "base_displacement", "base_attitude",
                 "target_speed", "target_rate")
 ANIMATION_FILE = "capture.gif"
+# Figures beyond the paper's: file stem -> what it shows.
+EXTRA_FIGURES = {
+    "actuators": "base forces and torque and every joint torque against time (from the "
+                 "logged ctrl)",
+    "plate_springs": "each plate spring's compression and elastic force against time (from "
+                     "the logged plate slides)",
+}
 
 
 def figure_file(paper_figure: int, name: str) -> str:
     """File name of one figure, e.g. fig06_contact_force.png."""
     return f"fig{paper_figure:02d}_{name}.png"
+
+
+def legend_outside(ax, *, right_axis: bool = False) -> None:
+    """The legend beside the axes, on the right, where it can never cover the data (with
+    a secondary right axis, below the axes instead)."""
+    if right_axis:
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncols=4, fontsize=8,
+                  frameon=False)
+    else:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
 
 
 def threshold_line(ax, value: float, label: str, *, both_signs: bool = False) -> None:
@@ -60,7 +77,7 @@ def finish_time_figure(fig: Figure, axes: list, title: str, ylabel: str, thresho
         ax.set_ylabel(ylabel)
         ax.set_xlim(0.0, duration)
     axes[0].set_title(title)
-    axes[0].legend(loc="upper right", fontsize=8)
+    legend_outside(axes[0])
     if zoom:
         axes[1].set_ylim(0.0, 2.0 * threshold)
         axes[1].set_title("detail near the threshold", fontsize=9)

@@ -44,6 +44,19 @@ def device_info(n_devices: int) -> dict[str, Any]:
             "local_devices": len(devs), "devices_used": n_devices}
 
 
+# Units of the gains (Eqs. 4 and 8), as gains files and summaries write them.
+GAIN_UNITS = {"m_T": "kg", "c_T": "N s/m", "k_T": "N/m", "m_R": "kg m^2",
+              "c_R": "N m s/rad", "k_R": "N m/rad", "kp_T": "s^-2", "kp_R": "s^-2",
+              "kd_T": "s^-1", "kd_R": "s^-1"}
+
+
+def write_readme(out: Path, title: str, files: Mapping[str, str]) -> None:
+    """README.md in an output folder: one line per file saying what it is."""
+    lines = [f"# {title}", "", "What each file in this folder is:", ""]
+    lines += [f"- `{name}`: {text}." for name, text in files.items()]
+    write_text(Path(out) / "README.md", "\n".join(lines) + "\n")
+
+
 def json_default(v):
     if isinstance(v, (np.floating, np.integer, np.bool_)):
         return v.item()

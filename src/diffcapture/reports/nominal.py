@@ -1,6 +1,5 @@
-"""The files of `diffcapture nominal`: trajectory.npz, gains.toml and summary.json, the
-table printed on stdout, and the check that recomputes the verdicts from the trajectory
-alone."""
+"""The files of `diffcapture nominal`: figures, trajectory.npz (`reports.trajectory`),
+gains.toml, summary.json and README.md, and the table printed on stdout."""
 
 from __future__ import annotations
 
@@ -14,16 +13,19 @@ import jax
 import numpy as np
 
 from diffcapture.cost import COST_TERMS
-from diffcapture.evaluation import Evaluation, evaluate
+from diffcapture.evaluation import Evaluation
 from diffcapture.gains_io import gains_toml_text
 from diffcapture.mjcf import ModelBundle
 from diffcapture.nominal import requirement_rows
 from diffcapture.plots.capture import write_figures
-from diffcapture.reports.common import json_safe, write_text
+from diffcapture.plots.style import ANIMATION_FILE, EXTRA_FIGURES, FIGURE_NAMES, figure_file
+from diffcapture.reports.common import GAIN_UNITS, json_safe, write_readme, write_text
+from diffcapture.reports.trajectory import (log_from_t0, verdicts_from_trajectory,  # noqa: F401
+                                            write_trajectory)
+from diffcapture.requirements import MARGIN_DEFINITIONS
 from diffcapture.rollout import RolloutResult
 from diffcapture.scenario import Scenario
 from diffcapture.scenario_io import scenario_to_dict
-from diffcapture.signals import SIGNALS, accumulators_from_samples, initial_signals
 
 SUMMARY_FILE = "summary.json"
 TRAJECTORY_FILE = "trajectory.npz"
@@ -54,21 +56,56 @@ def format_table(rows: list[dict[str, Any]], ev: Evaluation, i: int = 0) -> str:
     return "\n".join(lines)
 
 
+# Eq. 16's terms: unit and definition (cost.cost_terms).
+COST_TERM_DOCS = {
+    "e_T": ("m", "peak base centre-of-mass displacement"),
+    "e_R": ("rad", "peak base attitude error"),
+    "u_T": ("N", "mean |u_Tx| + mean |u_Ty|, the body-frame base forces"),
+    "u_R": ("N m", "mean |u_Rz|, the base torque"),
+    "u_J": ("N m", "sum over every joint of both arms of mean |joint torque|"),
+    "e_Tt": ("m/s", "mean target speed"),
+    "e_Rt": ("rad/s", "mean |target rate|"),
+}
+
+
+def cost_dict(ev: Evaluation, scenario: Scenario, i: int = 0) -> dict[str, Any]:
+    """Eq. 15's J with every term and coefficient by name, with units."""
+    c = scenario.cost
+    coefficients = {}
+    for j, t in enumerate(COST_TERMS):
+        unit, definition = COST_TERM_DOCS[t]
+        p1 = 1.0 / c.reference_scales[j]
+        coefficients[t] = {
+            "definition": definition, "unit": unit, "value": ev.terms[i, j],
+            "reference_scale": c.reference_scales[j], "reference_scale_unit": unit,
+            "P_i1": p1, "P_i1_unit": f"1/({unit})", "P_i2": c.relevance[j],
+            "P_i": p1 * c.relevance[j], "weighted": p1 * c.relevance[j] * ev.terms[i, j]}
+    return {"J": ev.J[i],
+            "J_definition": "Eq. 15: J = sum_i P_i term_i, P_i = P_i1 P_i2, P_i1 = 1 / "
+                            "reference_scale_i (cost.reference_scales), P_i2 the paper's "
+                            "relevance weights (cost.relevance); dimensionless",
+            "terms": {t: ev.terms[i, j] for j, t in enumerate(COST_TERMS)},
+            "term_units": {t: COST_TERM_DOCS[t][0] for t in COST_TERMS},
+            "coefficients": coefficients}
+
+
 def summary_dict(result: RolloutResult, ev: Evaluation, scenario: Scenario,
                  tables: Mapping[str, Any], rows: list[dict[str, Any]], device: jax.Device,
                  timings: Mapping[str, Any], i: int = 0) -> dict[str, Any]:
     """Everything summary.json records about one nominal run."""
+    arms = [f"arm{k + 1}" for k in range(scenario.arms.n_arms)]
     return json_safe({
         "passed": ev.passed[i],
         "diverged": ev.diverged[i],
         "diverged_at_s": float(result.diverged_at[i]) if ev.diverged[i] else None,
-        "requirements": {r["requirement"]: {"met": r["met"], "margin": r["margin"],
-                                            "value": r["value"], "threshold": r["threshold"],
-                                            **r["measured"]} for r in rows},
+        "requirements": {r["requirement"]: {
+            "met": r["met"], "margin": r["margin"],
+            "margin_definition": MARGIN_DEFINITIONS[r["requirement"]],
+            "value": r["value"], "threshold": r["threshold"], "measured": r["measured"]}
+            for r in rows},
         "hold_from_s": ev.hold_from[i],
-        "contact_lost_at_s": ev.contact_lost_at[i],
-        "cost": {"terms": {t: ev.terms[i, j] for j, t in enumerate(COST_TERMS)},
-                 "J": ev.J[i]},
+        "contact_lost_at_s": dict(zip(arms, ev.contact_lost_at[i])),
+        "cost": cost_dict(ev, scenario, i),
         "gains": tables,
         "duration_s": result.duration,
         "dtype": timings["dtype"],
@@ -76,58 +113,35 @@ def summary_dict(result: RolloutResult, ev: Evaluation, scenario: Scenario,
         "wall_time_s": {k: timings[k] for k in ("build_s", "simulate_s", "outputs_s", "total_s")
                         if k in timings},
         "steps": timings["steps"],
+        "units": {
+            "margin": "fraction of the requirement's threshold (hold: of hold_time); > 0 "
+                      "met with that room, < 0 violated by that fraction",
+            "measured": "in each field's name: _N newtons, _m metres, _deg degrees, "
+                        "_cm_s cm/s, _deg_s deg/s, _s seconds",
+            "hold_from_s": "s", "contact_lost_at_s": "s (null: never touched, or still "
+                                                     "touching at the end)",
+            "gains": GAIN_UNITS, "scenario": "as `diffcapture scenario` documents each key",
+        },
         "scenario": scenario_to_dict(scenario),
     })
 
 
-def write_trajectory(path: str | Path, result: RolloutResult, scenario: Scenario,
-                     i: int = 0) -> None:
-    """trajectory.npz: the log of batch element i.
-
-    time (T,) the instants of qpos (T, nq) and ctrl (T, nu); each SIGNAL by name (T,),
-    sampled at signal_time = time - dt (a signal is evaluated at the state before the
-    step that the logged qpos ends); dt, log_every, duration; and the rollout's
-    divergence flag (a diverged state is frozen, so its signals stay finite).
-    """
-    log = result.log
-    dt = scenario.simulation.dt
-    arrays = {"time": log["time"][i], "signal_time": log["time"][i] - dt,
-              "qpos": log["qpos"][i], "ctrl": log["ctrl"][i],
-              "dt": np.asarray(dt), "log_every": np.asarray(scenario.simulation.log_every),
-              "duration": np.asarray(result.duration),
-              "diverged": np.asarray(bool(result.diverged[i]))}
-    for k, name in enumerate(SIGNALS):
-        arrays[name] = log["signals"][i, :, k]
-    np.savez_compressed(path, **arrays)
-
-
-def verdicts_from_trajectory(npz_path: str | Path, scenario: Scenario) -> Evaluation:
-    """Recomputes the Section 4.1 verdicts (and Eq. 16 terms) from trajectory.npz alone.
-
-    The accumulators are rebuilt from the logged samples (`accumulators_from_samples`)
-    and scored by the same `evaluation.evaluate` as the rollout, so the only difference
-    from summary.json is sampling:
-    - contact_force and target_motion use the final values, which are the last logged
-      sample when the duration is a whole number of log intervals: the same numbers;
-    - distance and base_motion use peaks: a sampled peak is at most the true one, and
-      short of it by at most the signal's change over one log interval (log_every * dt);
-    - hold (and hold_from, contact-loss times) use instants known to one log interval:
-      the sampled hold_from is earlier by less than log_every * dt, so the hold margin
-      is larger by less than log_every * dt / hold_time;
-    - the Eq. 16 means are rectangle sums over samples (a few per cent in a short run).
-    A verdict can therefore differ only where its margin is within those bounds of 0.
-    """
-    z = np.load(npz_path)
-    signals = np.stack([z[name] for name in SIGNALS], axis=-1)
-    sample_dt = float(z["log_every"]) * float(z["dt"])
-    acc = accumulators_from_samples(signals, z["signal_time"], sample_dt, scenario,
-                                    initial_signals(scenario))
-    qpos = z["qpos"]
-    result = RolloutResult(accumulators=acc, diverged=np.asarray([bool(z["diverged"])]),
-                           diverged_at=np.asarray([-1.0]), final_qpos=qpos[-1:],
-                           final_qvel=np.full_like(qpos[-1:], np.nan),
-                           duration=float(z["duration"]))
-    return evaluate(result, scenario)
+def _readme_files(out: Path) -> dict[str, str]:
+    files = {}
+    for n, name in enumerate(FIGURE_NAMES, start=5):
+        files[figure_file(n, name)] = f"the paper's Fig. {n} equivalent ({name.replace('_', ' ')})"
+    for name, text in EXTRA_FIGURES.items():
+        files[f"{name}.png"] = text
+    files[ANIMATION_FILE] = ("animation of the capture from t = 0, with time, contact "
+                             "forces and the target's speed and rate")
+    files[SUMMARY_FILE] = ("verdicts of the Section 4.1 requirements (margin and its "
+                           "definition, measured values per arm), Eq. 15 cost with named "
+                           "terms and coefficients, gains, device, wall times, scenario")
+    files[TRAJECTORY_FILE] = ("the logged samples from t = 0 every log_every steps: time, "
+                              "qpos and ctrl with column names and units, every signal by "
+                              "name with its unit, initial and final qvel (numpy.load)")
+    files[GAINS_FILE] = "the gain set of this run (read it back with --gains)"
+    return files
 
 
 def write_outputs(out: str | Path, bundle: ModelBundle, result: RolloutResult,
@@ -138,12 +152,11 @@ def write_outputs(out: str | Path, bundle: ModelBundle, result: RolloutResult,
     out.mkdir(parents=True, exist_ok=True)
     s = bundle.scenario
     t0 = time.perf_counter()
-    log = result.log
-    signals = {name: log["signals"][0, :, k] for k, name in enumerate(SIGNALS)}
-    write_figures(out, bundle, log["time"][0], log["qpos"][0], signals,
+    log = log_from_t0(result, bundle)
+    write_figures(out, bundle, log["time"], log["qpos"], log["signals"], ctrl=log["ctrl"],
                   contact_lost_at=ev.contact_lost_at[0], hold_from=ev.hold_from[0],
                   animation=animation)
-    write_trajectory(out / TRAJECTORY_FILE, result, s)
+    write_trajectory(out / TRAJECTORY_FILE, result, bundle)
     write_text(out / GAINS_FILE, gains_toml_text(
         tables, "Gain set of this `diffcapture nominal` run (read it back with --gains)."))
     timings["outputs_s"] = time.perf_counter() - t0
@@ -151,4 +164,8 @@ def write_outputs(out: str | Path, bundle: ModelBundle, result: RolloutResult,
     rows = requirement_rows(result, ev, s)
     summary = summary_dict(result, ev, s, tables, rows, device, timings)
     (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    files = _readme_files(out)
+    if not animation:
+        files.pop(ANIMATION_FILE)
+    write_readme(out, "`diffcapture nominal`: the nominal capture of Section 4", files)
     return summary

@@ -13,11 +13,27 @@ from diffcapture.conditions import HEAD_ON_DEG
 from diffcapture.control import IMPEDANCE_FIELDS
 from diffcapture.evaluation import Evaluation
 from diffcapture.gains_io import GAIN_COLUMNS, gains_toml_text, tables_from_row
-from diffcapture.reports.common import csv_text, device_info, json_default, write_text
-from diffcapture.requirements import REQUIREMENTS
+from diffcapture.reports.common import (GAIN_UNITS, csv_text, device_info, json_default,
+                                        write_readme, write_text)
+from diffcapture.requirements import MARGIN_DEFINITIONS, REQUIREMENTS
 from diffcapture.scenario import Scenario
 from diffcapture.scenario_io import scenario_to_dict
 from diffcapture.sweep import ApplicabilityResult, GridResult, min_margin
+
+
+# Units of the CSV columns and summaries of `grid` and `range`.
+ROW_UNITS = {**GAIN_UNITS, "direction_deg": "deg", "speed_cm_s": "cm/s",
+             "rate_deg_s": "deg/s", "J": "dimensionless (Eq. 15)",
+             "e_T": "m", "e_R": "rad", "u_T": "N", "u_R": "N m", "u_J": "N m",
+             "e_Tt": "m/s", "e_Rt": "rad/s", "hold_from_s": "s",
+             "contact_lost_arm*_s": "s", "*_margin": "fraction of the requirement's threshold (hold: of hold_time); "
+                         "> 0 met, < 0 violated",
+             "min_margin": "the smallest *_margin of the row",
+             "duration_s": "s", "wall_s": "s"}
+
+
+def _units() -> dict:
+    return {"columns": ROW_UNITS, "margin_definitions": MARGIN_DEFINITIONS}
 
 
 def grid_rows(res: GridResult) -> list[dict[str, Any]]:
@@ -136,9 +152,19 @@ def write_grid_outputs(res: GridResult, scenario: Scenario, out_dir: str | Path)
         "wall_s": res.wall_s,
         "env_steps": len(res.grid) * steps,
         "device": device_info(res.run.n_devices),
+        "units": _units(),
         "scenario": scenario_to_dict(scenario),
     }
     write_text(out / "summary.json", json.dumps(summary, indent=1, default=json_default))
+    files = {"grid.csv": "one row per gain set: gains, each requirement's margin and "
+                         "verdict, the Eq. 16 terms and J (units in summary.json)",
+             "grid.md": "the grid in Table 2's layout with our verdict beside the paper's",
+             "best.toml": "the passing set with the smallest J, as a gains file (--gains); "
+                          "absent when no set passes",
+             "summary.json": "counts, the best set, agreement with Table 2, chunks, wall "
+                             "time, device, units, the scenario",
+             "chunks/": "finished chunks of the batch, reused when the command is run again"}
+    write_readme(out, "`diffcapture grid`: a gain grid on the nominal case", files)
     return summary
 
 
@@ -214,7 +240,26 @@ def write_applicability_outputs(res: ApplicabilityResult, scenario: Scenario,
         "wall_s": res.wall_s,
         "env_steps": len(res.evaluation.passed) * steps,
         "device": device_info(res.run.n_devices),
+        "units": _units(),
     }
     write_text(out / f"{stem}_summary.json",
                 json.dumps(summary, indent=1, default=json_default))
+    _range_readme(out)
     return summary
+
+
+def _range_readme(out: Path) -> None:
+    """README.md of a `range` folder, naming the files that are there."""
+    known = {
+        "table3.csv": "one row per gain set and target initial state (direction, speed, "
+                      "rate): margins, verdicts, Eq. 16 terms, J",
+        "table3.md": "Table 3's layout: pass or the failed requirements' numbers",
+        "table3_summary.json": "layout, gain sets, cells passed, wall time, device, units",
+        "map.csv": "the --fine map, as table3.csv", "map.md": "the --fine map as tables",
+        "map_summary.json": "the --fine map's summary, as table3_summary.json",
+        "chunks/": "finished chunks of the batches, reused when the command is run again"}
+    files = {k: v for k, v in known.items() if (out / k.rstrip("/")).exists()}
+    if "map.csv" in files:
+        files["map_*.png"] = "heatmaps of the --fine map (written after the map)"
+    write_readme(out, "`diffcapture range`: applicability over the target's initial state",
+                 files)

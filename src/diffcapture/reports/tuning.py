@@ -15,6 +15,8 @@ import numpy as np
 from diffcapture.conditions import TargetInitialState
 from diffcapture.gains_io import gains_toml_text, tables_from_gains
 from diffcapture.plots.tuning import plot_history
+from diffcapture.reports.common import GAIN_UNITS, write_readme
+from diffcapture.requirements import MARGIN_DEFINITIONS
 from diffcapture.scenario import Scenario
 from diffcapture.scenario_io import scenario_to_dict
 from diffcapture.tune import TuneResult
@@ -59,8 +61,24 @@ def write_tune_outputs(out: Path, result: TuneResult, scenario: Scenario, *,
                        **({} if result.best_iteration[j] < 0 else
                           {"best": result.metrics_at(j, int(result.best_iteration[j]))})}
                       for j in range(n)],
-        "grid_best": reference, "scenario": scenario_to_dict(scenario),
+        "grid_best": reference,
+        "units": {"gains": GAIN_UNITS, "J": "dimensionless (Eq. 15)",
+                  "loss": "J + penalty, dimensionless", "penalty": "dimensionless",
+                  "margins": "fractions of each requirement's threshold",
+                  "margin_definitions": MARGIN_DEFINITIONS,
+                  "target_initial_states": {"vx": "m/s", "vy": "m/s", "rate": "rad/s"},
+                  "duration_s": "s", "compile_s": "s", "seconds_per_iteration": "s",
+                  "options.learning_rate": "per iteration, in natural-log-gain space"},
+        "scenario": scenario_to_dict(scenario),
     }
+    write_readme(out, "`diffcapture tune`: gradient tuning of the gains", {
+        "history.csv": "one row per (iteration, start): gains, J, penalty, loss, margins",
+        "J_vs_iteration.png": "J against iteration for every start (the grid's best as a "
+                              "line when given)",
+        "summary.json": "options, starts, the best iterate of each start and overall, "
+                        "device, compile and iteration times, units, the scenario",
+        "best.toml": "the best gains as a gains file (--gains, --start); absent when no "
+                     "start reached a finite objective"})
     if i < 0:
         summary["best"] = None
         (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
