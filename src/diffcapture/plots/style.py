@@ -60,10 +60,10 @@ def event_line(ax, t: float | None, label: str, ls=":", color: str = MARKER_COLO
 
 def time_figure(zoom: bool) -> tuple[Figure, list]:
     if zoom:
-        fig = Figure(figsize=(7.5, 6.2), dpi=110, layout="constrained")
+        fig = Figure(figsize=(9.5, 6.2), dpi=110, layout="constrained")
         axes = list(fig.subplots(2, 1, sharex=True, height_ratios=(3, 2)))
     else:
-        fig = Figure(figsize=(7.5, 4.2), dpi=110, layout="constrained")
+        fig = Figure(figsize=(9.5, 4.2), dpi=110, layout="constrained")
         axes = [fig.subplots()]
     for ax in axes:
         ax.grid(True, lw=0.3, alpha=0.6)
