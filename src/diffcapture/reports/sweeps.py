@@ -65,8 +65,8 @@ def agreement_caveat(res: GridResult) -> str | None:
     if abs(d - PAPER_DURATION_S) < 1e-9:
         return None
     return (f"not comparable: Table 2's verdicts are for {PAPER_DURATION_S:g} s captures and "
-            f"this run is {d:g} s (requirement 5 needs 1 and 4 held for the last "
-            f"seconds of the capture, so a shorter run judges a different requirement)")
+            f"this run is {d:g} s (requirement 5 needs 1 and 4 held for hold_time before "
+            f"the end, so a shorter run judges a different requirement)")
 
 
 def _failed(ev: Evaluation, i: int) -> str:
