@@ -19,17 +19,16 @@ from diffcapture.errors import ScenarioError
 DEFAULT_OUT = "runs/nominal"
 
 
-def _progress_printer(duration: float, steps_total: int):
-    t0 = time.perf_counter()
-    tty = sys.stderr.isatty()
+def _progress_printer(duration: float):
+    """The rollout's progress(done_steps, total_steps) as a bar in simulated seconds."""
+    from diffcapture.batch import ProgressBar
+
+    bar = ProgressBar("nominal", unit="s simulated", chunked=False)
 
     def progress(done: int, total: int) -> None:
-        wall = time.perf_counter() - t0
-        line = (f"nominal: {duration * done / total:6.1f} / {duration:g} s simulated, "
-                f"{wall:6.1f} s wall")
-        end = "\r" if tty and done < total else "\n"
-        print(line, end=end, file=sys.stderr, flush=True)
+        bar(duration * done / total, duration)
 
+    progress.bar = bar
     return progress
 
 
@@ -38,8 +37,8 @@ def register(subparsers) -> None:
         "nominal", help="run the nominal capture (Section 4) and write Figs. 5-10, an "
                         "animation, summary.json and trajectory.npz",
         description="Runs the nominal capture of Section 4 with one gain set and writes "
-                    "Figs. 5-10 (PNG), capture.gif, summary.json, trajectory.npz and "
-                    "gains.toml. Runs on the CPU in JAX's default float type (float32; "
+                    "Figs. 5-10 (PNG), actuator and plate-spring figures, capture.gif, "
+                    "summary.json, trajectory.npz, gains.toml and README.md. Runs on the CPU in JAX's default float type (float32; "
                     "set JAX_ENABLE_X64=1 for float64).")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                    help=f"output folder (default {DEFAULT_OUT})")
@@ -51,11 +50,14 @@ def register(subparsers) -> None:
                         "written it, else the scenario's [impedance]/[base_pd]")
     p.add_argument("--gain", metavar="NAME=VALUE", action="append", default=[],
                    dest="gain_overrides",
-                   help="override one gain, e.g. m_T=20 or c_T=[500,600] (repeatable)")
+                   help="override one gain in SI units (m_T kg, c_T N s/m, k_T N/m, m_R kg m^2, "
+                        "c_R N m s/rad, k_R N m/rad), e.g. m_T=20 or c_T=[500,600] for one "
+                        "value per arm (repeatable; default: none)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
-                   help="simulated time (default simulation.duration, 60 s)")
+                   help="simulated time, s (default simulation.duration, 60 s)")
     p.add_argument("--contact", choices=("penalty", "mjx"),
-                   help="contact law (default contact.law)")
+                   help="contact law: penalty (k d^1.5, computed in JAX) or mjx (MuJoCo's soft "
+                        "contact) (default contact.law, penalty)")
     p.add_argument("--platform", choices=("cpu", "default"), default="cpu",
                    help="where to run: cpu (default) or JAX's default device (a GPU if any)")
     p.set_defaults(func=run)
@@ -86,9 +88,10 @@ def run(args) -> int:
         tables = merge_gain_tables(tables, parse_gain_override(text), s, f"--gain {text}")
     device = jax.devices("cpu")[0] if args.platform == "cpu" else jax.devices()[0]
     print(f"nominal: {s.simulation.duration:g} s on {device.platform} "
-          f"({device.device_kind}), compiling...", file=sys.stderr, flush=True)
-    bundle, result, ev, timings = run_nominal(
-        s, tables, device=device, progress=_progress_printer(s.simulation.duration, s.n_steps))
+          f"({device.device_kind})", file=sys.stderr, flush=True)
+    progress = _progress_printer(s.simulation.duration)
+    progress.bar.compiling("the logged rollout", device.platform, job="nominal")
+    bundle, result, ev, timings = run_nominal(s, tables, device=device, progress=progress)
     summary = write_outputs(args.out, bundle, result, ev, tables, device, timings)
     print(format_table(requirement_rows(result, ev, s), ev))
     print(f"wall time {time.perf_counter() - t_start:.1f} s (simulation "
