@@ -291,9 +291,12 @@ def physics_plant(bundle: ModelBundle, physics: Physics) -> Plant:
         physics.spring_stiffness.astype(m.jnt_stiffness.dtype))
     damping = m.dof_damping.at[lay.plate_dofs].set(
         physics.spring_damping.astype(m.dof_damping.dtype))
-    jnt_pos = m.jnt_pos.at[lay.target_hinge, :2].set(physics.target_com.astype(m.jnt_pos.dtype))
+    # The target's hinge sits at its centre of mass (mjcf), so it moves with the offset.
+    jnt_pos = m.jnt_pos.at[lay.target_hinge, :2].set(
+        physics.target_com.astype(m.jnt_pos.dtype))
     model = m.replace(
-        jnt_pos=jnt_pos, body_mass=m.body_mass.at[tb].set(physics.target_mass.astype(m.body_mass.dtype)),
+        jnt_pos=jnt_pos,
+        body_mass=m.body_mass.at[tb].set(physics.target_mass.astype(m.body_mass.dtype)),
         body_inertia=m.body_inertia.at[tb].set(inertia),
         body_ipos=m.body_ipos.at[tb, :2].set(physics.target_com.astype(m.body_ipos.dtype)),
         body_pos=body_pos, body_quat=body_quat, jnt_stiffness=stiffness,
