@@ -17,7 +17,7 @@ PACKAGE = ROOT / "src" / "diffcapture"
 
 # Bottom to top. A module may import any module above it in this list, never one below.
 LAYERS = (
-    "errors", "pytree", "scenario", "scenario_io", "tune_options",
+    "errors", "outputs", "pytree", "scenario", "scenario_io", "tune_options",
     "mjx_compat", "mjcf", "jacobians", "contact", "control",
     "signals", "conditions", "rollout",
     "requirements", "cost", "evaluation",

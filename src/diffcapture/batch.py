@@ -1,13 +1,21 @@
 """The one executor of batched rollouts: sweeps, tuning references and benchmarks all run
 their (gain set, target initial state) batches through `run_batch`.
 
-A batch is cut into equal chunks of at most `max_batch` elements (the last one padded),
-each chunk is sharded over every local device along its batch axis (`jax.make_mesh`,
-`NamedSharding`) and, with a cache folder, its results are written atomically to
-`DIR/<key>/` as soon as it finishes. The key hashes everything the numbers depend on
-(scenario, duration, dtype, the batch's inputs, the chunk layout), so a run started again
-with the same arguments loads the finished chunks and computes only the rest, and gives
-the same results as an uninterrupted run. Each element is independent (the rollout
+A batch is cut into equal chunks of at most `max_batch` elements and, with a cache
+folder, each chunk's results are written atomically to `DIR/<key>/` as soon as it
+finishes. A chunk runs as calls of ONE compiled width (`call_width`), each sharded over
+every local device along its batch axis (`jax.make_mesh`, `NamedSharding`), the last call
+padded. On the CPU that width is fixed (8 per device), whatever `max_batch` or the batch
+size, so an element's numbers are bitwise the same in any chunking, padding or company
+(tests/test_reliability.py); on a GPU a chunk is padded to a power-of-two bucket, and
+results may differ in the last bits between layouts that give different buckets.
+
+The key hashes everything the numbers depend on (scenario, duration, dtype, the batch's
+inputs, the chunk layout, the package version and a hash of its numerical source files,
+the JAX, jaxlib and MuJoCo versions), so a run started again with the same arguments loads
+the finished chunks and computes only the rest, and gives the same results as an
+uninterrupted run; a chunk file that cannot be read is named, moved aside and computed
+again. Each element is independent (the rollout
 freezes and flags an element that diverges), so one bad gain set changes nothing else in
 its chunk. Progress and time estimates are reported from the host between chunks.
 """
@@ -33,15 +41,22 @@ from diffcapture.control import Gains
 from diffcapture.errors import EmptyRangeError, GridError
 from diffcapture.gains_io import gains_batch, scenario_gains
 from diffcapture.mjcf import build_model
+from diffcapture.outputs import record_written, remove_written_tree
 from diffcapture.rollout import Rollout, RolloutResult
 from diffcapture.scenario import Scenario
 from diffcapture.scenario_io import scenario_to_dict
+from diffcapture.signals import ACCUMULATOR_FIELDS
 
 # Elements per chunk when the user gives no --max-batch: a CPU gains nothing from wide
 # batches beyond its cores' vector units, a GPU needs thousands to fill (mjx-facts.md).
 DEFAULT_MAX_BATCH = {"cpu": 64, "gpu": 8192}
 
-_CHUNK_FORMAT = 1  # bump when the chunk file contents change
+# Elements per compiled call on the CPU (per device): one width for every chunk, so no
+# element's arithmetic depends on the batch layout (XLA vectorises differently at
+# different widths). 8 fills two AVX2 registers of float64 lanes or one AVX-512.
+CPU_CALL_WIDTH = 8
+
+_CHUNK_FORMAT = 2  # bump when the chunk file contents change
 
 
 @dataclass(frozen=True)
@@ -66,6 +81,15 @@ class ChunkLayout:
 
     def bounds(self, c: int) -> tuple[int, int]:
         return c * self.size, min((c + 1) * self.size, self.n)
+
+
+def call_width(size: int, n_devices: int, backend: str | None = None) -> int:
+    """Elements per compiled call for a chunk of `size` on `n_devices` devices."""
+    backend = backend or jax.default_backend()
+    if backend == "cpu":
+        return CPU_CALL_WIDTH * n_devices
+    per_device = -(-size // n_devices)
+    return (1 << max(per_device - 1, 0).bit_length()) * n_devices
 
 
 def default_max_batch() -> int:
@@ -97,11 +121,40 @@ def _digest(tree) -> str:
     return h.hexdigest()
 
 
+# The package's modules that do not change any simulated number (front ends, files,
+# figures); every other .py file of the package is hashed into the chunk key.
+_NON_NUMERICAL = ("cli", "plots", "reports")
+
+
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """Hash of the package version, its numerical source files and the versions of the
+    libraries that compute (JAX, jaxlib, MuJoCo): a change to any of them changes every
+    chunk key, so a resume never reuses numbers of other code."""
+    import importlib.metadata as md
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for dist in ("diffcapture", "jax", "jaxlib", "mujoco", "mujoco-mjx"):
+        try:
+            h.update(f"{dist}={md.version(dist)};".encode())
+        except md.PackageNotFoundError:
+            h.update(f"{dist}=?;".encode())
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root)
+        if rel.parts[0] in _NON_NUMERICAL:
+            continue
+        h.update(str(rel).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
 def sweep_key(scenario: Scenario, duration: float, dtype_name: str, gains: Gains,
               ics: TargetInitialState, layout: ChunkLayout) -> str:
     """Hash of everything a sweep's numbers depend on (not of the devices it runs on)."""
     payload = json.dumps({
         "format": _CHUNK_FORMAT,
+        "code": code_fingerprint(),
         "scenario": scenario_to_dict(scenario),
         "duration": duration,
         "dtype": dtype_name,
@@ -115,18 +168,44 @@ def sweep_key(scenario: Scenario, duration: float, dtype_name: str, gains: Gains
 _RESULT_ARRAYS = ("diverged", "diverged_at", "final_qpos", "final_qvel")
 
 
-def _save_chunk(path: Path, result: RolloutResult, keep: int) -> None:
-    """Atomic: written beside its final name, then renamed over it."""
-    arrays = {f"acc_{k}": v[:keep] for k, v in result.accumulators.items()}
-    arrays.update({k: getattr(result, k)[:keep] for k in _RESULT_ARRAYS})
+def _save_chunk(path: Path, piece: dict[str, np.ndarray]) -> None:
+    """Atomic: recorded in the folder's manifest, written beside its final name, then
+    renamed over it."""
+    record_written(path)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-    np.savez(tmp, **arrays)
+    np.savez(tmp, **piece)
     os.replace(tmp, path)
 
 
-def _load_chunk(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path) as z:
-        return {k: z[k] for k in z.files}
+class DamagedChunk(Exception):
+    """A chunk file that cannot be read back as the chunk it should hold."""
+
+
+def _load_chunk(path: Path, n: int, expected: set[str]) -> dict[str, np.ndarray]:
+    """The arrays of a chunk file of `n` elements; DamagedChunk if it is truncated, not
+    an npz, lacks an array, or holds the wrong number of elements or NaN flags."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            piece = {k: z[k] for k in z.files}
+    except Exception as err:  # noqa: BLE001 (zip, EOF, pickle, OS errors alike)
+        raise DamagedChunk(f"{type(err).__name__}: {err}") from None
+    missing = sorted(expected - set(piece))
+    if missing:
+        raise DamagedChunk(f"no array {missing[0]}")
+    bad = [k for k, v in piece.items() if v.ndim == 0 or v.shape[0] != n]
+    if bad:
+        raise DamagedChunk(f"array {bad[0]} does not hold {n} elements")
+    return piece
+
+
+def _move_aside(path: Path) -> Path:
+    """Renames a damaged chunk file out of the way (recorded, so --no-resume removes it)."""
+    k = 0
+    while (aside := path.with_name(f"{path.name}.damaged{k or ''}")).exists():
+        k += 1
+    record_written(aside)
+    os.replace(path, aside)
+    return aside
 
 
 def _slice_pad(tree, lo: int, hi: int, size: int):
@@ -193,7 +272,8 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
         chunk_dir.mkdir(parents=True, exist_ok=True)
         manifest = chunk_dir / "manifest.json"
         if not manifest.exists():
-            tmp = manifest.with_suffix(".tmp")
+            record_written(manifest)
+            tmp = manifest.with_name(f".manifest.{os.getpid()}.tmp")
             tmp.write_text(json.dumps({"key": key, "n": n, "chunk_size": layout.size,
                                        "n_chunks": layout.n_chunks, "duration": duration,
                                        "dtype": dtype_name}, indent=1))
@@ -202,15 +282,25 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
         i, m = part
         if cache_dir is None or not (m >= 1 and 0 <= i < m):
             raise GridError(f"part {i}/{m}: needs a cache folder and 0 <= i < n")
+    width = call_width(layout.size, n_dev)
     rollout = None
+    expected = {f"acc_{k}" for k in ACCUMULATOR_FIELDS} | set(_RESULT_ARRAYS)
     missing: list[int] = []
     pieces: list[dict[str, np.ndarray]] = []
     run = BatchRun(result=None, key=key, layout=layout, n_devices=n_dev)  # type: ignore
     for c in range(layout.n_chunks):
         lo, hi = layout.bounds(c)
         path = chunk_dir / f"chunk_{c:05d}.npz" if chunk_dir is not None else None
+        piece = None
         if path is not None and path.exists():
-            pieces.append(_load_chunk(path))
+            try:
+                piece = _load_chunk(path, hi - lo, expected)
+            except DamagedChunk as err:
+                aside = _move_aside(path)
+                print(f"diffcapture: chunk {path} cannot be read ({err}); moved to "
+                      f"{aside.name} and computing it again", file=sys.stderr, flush=True)
+        if piece is not None:
+            pieces.append(piece)
         elif part is not None and c % part[1] != part[0]:
             missing.append(c)
             continue
@@ -218,18 +308,23 @@ def run_batch(scenario: Scenario, gains: Gains, ics: TargetInitialState, *,
             if rollout is None:
                 rollout = _rollout(scenario, duration, dtype_name, devices)
             t0 = time.perf_counter()
-            g = _slice_pad(gains, lo, hi, layout.size)
-            x = _slice_pad(ics, lo, hi, layout.size)
-            inner = None
-            if progress is not None:
-                inner = lambda done, total, c=c: progress(c + 0.999 * done / total,  # noqa
-                                                          layout.n_chunks)
-            res = rollout(g, x, progress=inner)
-            keep = hi - lo
-            piece = {f"acc_{k}": v[:keep] for k, v in res.accumulators.items()}
-            piece.update({k: getattr(res, k)[:keep] for k in _RESULT_ARRAYS})
+            calls = []
+            n_calls = -(-(hi - lo) // width)
+            for j in range(n_calls):
+                a, b = lo + j * width, min(lo + (j + 1) * width, hi)
+                inner = None
+                if progress is not None:
+                    inner = (lambda done, total, c=c, j=j:  # noqa: E731
+                             progress(c + 0.999 * (j + done / total) / n_calls,
+                                      layout.n_chunks))
+                res = rollout(_slice_pad(gains, a, b, width), _slice_pad(ics, a, b, width),
+                              progress=inner)
+                call = {f"acc_{k}": v[:b - a] for k, v in res.accumulators.items()}
+                call.update({k: getattr(res, k)[:b - a] for k in _RESULT_ARRAYS})
+                calls.append(call)
+            piece = {k: np.concatenate([p[k] for p in calls]) for k in calls[0]}
             if path is not None:
-                _save_chunk(path, res, keep)
+                _save_chunk(path, piece)
             pieces.append(piece)
             run.computed_chunks.append(c)
             run.chunk_wall_s.append(time.perf_counter() - t0)
@@ -305,8 +400,15 @@ def estimate_seconds(scenario: Scenario, n_elements: int, duration: float | None
     dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
     devices = tuple(devices) if devices is not None else tuple(jax.local_devices())
     layout = ChunkLayout.plan(n_elements, max_batch or default_max_batch(), len(devices))
+    width = call_width(layout.size, len(devices))
     rollout = _rollout(scenario, duration, dtype_name, devices)
-    g = gains_batch([scenario_gains(scenario)] * layout.size, scenario.arms.n_arms)
-    x = repeated_nominal(scenario, layout.size)
+    g = gains_batch([scenario_gains(scenario)] * width, scenario.arms.n_arms)
+    x = repeated_nominal(scenario, width)
     per_step = rollout.seconds_per_step(g, x)
-    return per_step * rollout.total_steps * layout.n_chunks
+    return per_step * rollout.total_steps * layout.n_chunks * -(-layout.size // width)
+
+
+def remove_chunk_cache(cache_dir: str | Path) -> list[Path]:
+    """Removes the chunk files the tool wrote under `cache_dir` (--no-resume); returns
+    the files it kept because the tool did not write them."""
+    return remove_written_tree(cache_dir)

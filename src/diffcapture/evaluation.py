@@ -6,6 +6,7 @@ live in `requirements` and `cost`.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import jax
@@ -22,7 +23,11 @@ from diffcapture.scenario import Scenario
 class Evaluation:
     """Per-element verdicts (numpy, leading batch axis).
 
-    A diverged element meets no requirement and has J = inf, so it is never "best".
+    A diverged element meets no requirement, and its margins, Eq. 16 terms, J, hold and
+    contact-loss times are NaN (the rollout froze its state; those numbers describe
+    nothing), so it is never "best"; `diverged_at` says when it diverged (s, NaN for an
+    element that did not). A requirement in `not_judged` (the hold of a run shorter than
+    the hold time, see `without_judging`) counts neither for nor against `passed`.
     """
 
     met: dict[str, np.ndarray]
@@ -33,6 +38,8 @@ class Evaluation:
     diverged: np.ndarray
     terms: np.ndarray
     J: np.ndarray
+    diverged_at: np.ndarray | None = None
+    not_judged: tuple[str, ...] = ()
 
     def rows(self) -> list[dict]:
         """One flat dict per element: each requirement's pass and margin, the verdict,
@@ -41,10 +48,13 @@ class Evaluation:
         for i in range(len(self.passed)):
             row = {}
             for name in REQUIREMENTS:
-                row[f"{name}_met"] = bool(self.met[name][i])
-                row[f"{name}_margin"] = float(self.margins[name][i])
+                judged = name not in self.not_judged
+                row[f"{name}_met"] = bool(self.met[name][i]) if judged else "not judged"
+                row[f"{name}_margin"] = float(self.margins[name][i]) if judged else np.nan
             row["passed"] = bool(self.passed[i])
             row["diverged"] = bool(self.diverged[i])
+            row["diverged_at"] = (float(self.diverged_at[i]) if self.diverged_at is not None
+                                  and self.diverged[i] else np.nan)
             row["hold_from_s"] = float(self.hold_from[i])
             for k in range(self.contact_lost_at.shape[1]):
                 row[f"contact_lost_arm{k + 1}_s"] = float(self.contact_lost_at[i, k])
@@ -61,16 +71,29 @@ def evaluate(result: RolloutResult, scenario: Scenario) -> Evaluation:
     dt = scenario.simulation.dt
     duration = result.duration
     margins = jax.device_get(requirement_margins(acc, scenario, duration))
-    margins = {k: np.asarray(v, float) for k, v in margins.items()}
     diverged = np.asarray(result.diverged, bool)
+    margins = {k: np.where(diverged, np.nan, np.asarray(v, float)) for k, v in margins.items()}
     met = {k: np.asarray(v) & ~diverged for k, v in requirements_met(margins).items()}
     passed = np.logical_and.reduce([met[k] for k in REQUIREMENTS])
     J, terms = jax.device_get(cost_eq15(acc, scenario, duration))
-    J = np.where(diverged, np.inf, np.asarray(J, float))
+    J = np.where(diverged, np.nan, np.asarray(J, float))
+    terms = np.where(diverged[:, None], np.nan, np.asarray(terms, float))
     hold = np.asarray(hold_from(acc, dt), float)
     holds_at_end = met["contact_force"] & met["target_motion"]
     hold = np.where(holds_at_end, hold, np.nan)
     lost = np.asarray(contact_lost_at(acc, duration, dt), float)
+    lost = np.where(diverged[:, None], np.nan, lost)
+    at = np.where(diverged, np.asarray(result.diverged_at, float), np.nan)
     return Evaluation(met=met, margins=margins, passed=passed, hold_from=hold,
-                      contact_lost_at=lost, diverged=diverged, terms=np.asarray(terms, float),
-                      J=J)
+                      contact_lost_at=lost, diverged=diverged, terms=terms, J=J,
+                      diverged_at=at)
+
+
+def without_judging(ev: Evaluation, names: tuple[str, ...]) -> Evaluation:
+    """`ev` with the requirements `names` reported as not judged: `passed` then needs
+    only the others (for a run too short to judge the hold, asked for explicitly)."""
+    judged = [k for k in REQUIREMENTS if k not in names]
+    passed = (np.logical_and.reduce([ev.met[k] for k in judged]) if judged
+              else ~ev.diverged)
+    return dataclasses.replace(ev, passed=passed & ~ev.diverged,
+                               not_judged=tuple(dict.fromkeys(ev.not_judged + names)))

@@ -122,11 +122,17 @@ def parse_gain_override(text: str) -> dict[str, dict[str, Any]]:
     if not table:
         raise ScenarioError(f"--gain {text!r}: unknown gain {key!r}: allowed "
                             f"{', '.join(GAIN_COLUMNS)}")
+    bad = ScenarioError(f"--gain {text!r}: {raw!r} is not a number or a list of numbers "
+                        "on one line")
+    if any(ch in text for ch in "\n\r\x00"):
+        raise bad
     try:
-        value = tomllib.loads(f"v = {raw}")["v"]
+        parsed = tomllib.loads(f"v = {raw}")
     except tomllib.TOMLDecodeError:
-        raise ScenarioError(f"--gain {text!r}: {raw!r} is not a number or a list of "
-                            "numbers") from None
+        raise bad from None
+    if set(parsed) != {"v"}:
+        raise bad
+    value = parsed["v"]
     return {table: {key: value}}
 
 

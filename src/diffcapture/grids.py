@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import itertools
+import math
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -19,6 +20,11 @@ from diffcapture.errors import (EmptyRangeError, GridError, InvalidGainError,
                                 UnknownColumnError)
 from diffcapture.gains_io import GAIN_COLUMNS
 from diffcapture.scenario import Scenario, check_gain
+
+# Most gain sets in one grid (a file or a Cartesian product): 100 times Table 2's
+# product of every axis the paper varies; a larger grid is almost surely a typo in a
+# count, and its rows alone would take gigabytes.
+MAX_GRID_SETS = 100_000
 
 # Table 2's own descriptive columns, accepted in any grid CSV so that table2.csv is one.
 PAPER_COLUMNS = ("set", "ratio", "paper_symbol", "paper_pass", "interpreted")
@@ -98,8 +104,16 @@ def grid_from_csv_text(text: str, scenario: Scenario, source: str = "grid CSV") 
     lines = [l for l in text.splitlines() if l.strip() and not l.lstrip().startswith("#")]
     if not lines:
         raise EmptyRangeError(f"{source}: no header and no gain sets")
-    reader = csv.DictReader(lines)
-    header = [h.strip() for h in reader.fieldnames or []]
+    try:
+        table = list(csv.reader(lines))
+    except csv.Error as err:
+        raise GridError(f"{source}: not a valid CSV file: {err}") from None
+    header = [h.strip() for h in table[0]]
+    seen = set()
+    for h in header:
+        if h in seen:
+            raise GridError(f"{source}: column {h!r} appears twice in the header")
+        seen.add(h)
     unknown = [h for h in header if h not in GAIN_COLUMNS and h not in PAPER_COLUMNS]
     if unknown:
         raise UnknownColumnError(
@@ -111,8 +125,14 @@ def grid_from_csv_text(text: str, scenario: Scenario, source: str = "grid CSV") 
                         f"{', '.join(IMPEDANCE_FIELDS)} are required)")
     has_paper = "paper_pass" in header
     rows, paper = [], []
-    for n, raw in enumerate(reader, start=1):
-        raw = {(k or "").strip(): (v or "").strip() for k, v in raw.items()}
+    if len(table) - 1 > MAX_GRID_SETS:
+        raise GridError(f"{source}: {len(table) - 1} gain sets: allowed at most "
+                        f"{MAX_GRID_SETS} in one grid")
+    for n, cells in enumerate(table[1:], start=1):
+        if len(cells) != len(header):
+            raise GridError(f"{source} set {n}: {len(cells)} cells: allowed exactly "
+                            f"{len(header)}, one per header column")
+        raw = {k: v.strip() for k, v in zip(header, cells)}
         rows.append({k: _number(raw[k], k, f"{source} set {n}") for k in GAIN_COLUMNS
                      if k in raw and raw[k] != ""})
         if has_paper:
@@ -169,6 +189,9 @@ def _axis_values(spec: Any, where: str) -> list[float]:
             raise GridError(f"{where}.{kind}: count {count!r} is not an integer")
         if count < 1:
             raise EmptyRangeError(f"{where}.{kind}: count {count} gives no values")
+        if count > MAX_GRID_SETS:
+            raise GridError(f"{where}.{kind}: count {count} is out of range: allowed at "
+                            f"most {MAX_GRID_SETS}")
         if kind == "logspace":
             if lo <= 0 or hi <= 0:
                 raise InvalidGainError(f"{where}.logspace: ends must be > 0, got {lo}, {hi}")
@@ -222,6 +245,10 @@ def grid_from_toml_data(data: Mapping[str, Any], scenario: Scenario,
     axes.update({k: _axis_values(pd[k], f"{source}: base_pd.{k}")
                  for k in BASE_PD_FIELDS if k in pd})
     names = list(axes)
+    size = math.prod(len(axes[n]) for n in names)
+    if size > MAX_GRID_SETS:
+        raise GridError(f"{source}: the product of the axes has {size} gain sets: allowed "
+                        f"at most {MAX_GRID_SETS}")
     rows = []
     for combo in itertools.product(*(axes[n] for n in names)):
         v = dict(zip(names, combo))
@@ -241,8 +268,13 @@ def load_grid(path: str | Path, scenario: Scenario) -> GainGrid:
     path = Path(path)
     try:
         text = path.read_text("utf-8")
+    except UnicodeDecodeError as err:
+        raise GridError(f"{path}: not a UTF-8 text file (byte {err.start}): a grid is a "
+                        ".csv or .toml text file") from None
     except OSError as err:
-        raise GridError(f"{path}: cannot read: {err.strerror}") from None
+        raise GridError(f"{path}: cannot read: {err.strerror or err}") from None
+    if "\x00" in text:
+        raise GridError(f"{path}: holds NUL bytes: a grid is a .csv or .toml text file")
     if path.suffix.lower() == ".csv":
         return grid_from_csv_text(text, scenario, source=str(path))
     if path.suffix.lower() == ".toml":

@@ -89,7 +89,9 @@ def requirement_rows(result: RolloutResult, ev: Evaluation, scenario: Scenario,
     rows = []
     for name in REQUIREMENTS:
         text, threshold, measured = values[name]
+        judged = name not in ev.not_judged
         rows.append({"requirement": name, "value": text, "threshold": threshold,
-                     "margin": float(ev.margins[name][i]), "met": bool(ev.met[name][i]),
+                     "margin": float(ev.margins[name][i]),
+                     "met": bool(ev.met[name][i]) if judged else None, "judged": judged,
                      "measured": measured})
     return rows

@@ -331,22 +331,54 @@ class Scenario:
 # ---------------------------------------------------------------------------------------
 # Validation
 
+# Bounds that every number of a scenario, a gains file or a grid must respect, so that
+# what is simulated stays finite in float32 (the default dtype, largest value 3.4e38):
+# any value is at most MAX_MAGNITUDE in size, so a product of two values (a gain times
+# an error, a stiffness times a displacement) stays below 1e24 and a sum of squares over
+# even MAX_STEPS_HARD steps below 1e33. A quantity that must be > 0 is at least
+# MIN_POSITIVE, so its inverse (Eq. 6 divides by a virtual mass, MuJoCo inverts masses
+# and inertias) is at most 1e12; MuJoCo itself refuses masses and inertias below
+# mjMINVAL = 1e-15 with an error, which this bound keeps well away from.
+MAX_MAGNITUDE = 1.0e12
+MIN_POSITIVE = 1.0e-12
+# Time step bounds: below 1 microsecond a 60 s run is 6e7 steps (see the step budget of
+# the command line); above 10 ms the explicit integrator misses the plate spring's 21 ms
+# period (Spring defaults).
+MIN_DT, MAX_DT = 1.0e-6, 1.0e-2
+# Integer settings: a period, a log interval or a chunk longer than this many steps (at
+# 2 ms, 33 minutes) describes nothing the paper's 60 s manoeuvre needs and would be
+# planned as one enormous compiled loop.
+MAX_STEP_COUNT = 10**6
+# MuJoCo's constraint solver converges in a few iterations on this model (Contact doc);
+# more than this is a typo.
+MAX_SOLVER_ITERATIONS = 1000
+# Longest simulated time a scenario may ask for (a day): longer runs are refused here,
+# and the command line's step budget refuses far shorter ones unless asked.
+MAX_DURATION = 86400.0
+
 # The virtual masses divide Eq. 6, so they must be > 0; every damping, stiffness and PD
 # gain may be 0 (that term switched off) but not negative.
 POSITIVE_GAINS = ("m_T", "m_R")
+
+
+def is_number(v: Any) -> bool:
+    """A real number that is not a bool (TOML's true would otherwise pass as 1)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def check_gain(name: str, value: Any, where: str = "", n_arms: int | None = None):
     """The one validator of gain values (scenario sections, gains files, grids, --gain).
 
     `name` is the gain's key, optionally with its table (`impedance.m_T`); a value is a
-    finite number, > 0 for a virtual mass and >= 0 otherwise; with `n_arms`, a list of
-    one value per arm is allowed too. Returns the value as float (or list of floats);
-    raises NegativeGainError or InvalidGainError whose message starts with `where` (the
-    file or the grid row) and names the field and its allowed range.
+    finite number of at most MAX_MAGNITUDE, >= MIN_POSITIVE for a virtual mass and >= 0
+    otherwise; with `n_arms`, a list of one value per arm is allowed too. Returns the
+    value as float (or list of floats); raises NegativeGainError or InvalidGainError
+    whose message starts with `where` (the file or the grid row) and names the field and
+    its allowed range.
     """
     key = name.rsplit(".", 1)[-1]
-    allowed = "a finite number > 0" if key in POSITIVE_GAINS else "a finite number >= 0"
+    allowed = (f"a number in [{MIN_POSITIVE:g}, {MAX_MAGNITUDE:g}]" if key in POSITIVE_GAINS
+               else f"a number in [0, {MAX_MAGNITUDE:g}]")
     if n_arms is not None:
         allowed += f" (or a list of {n_arms}, one per arm)"
     prefix = f"{where}: " if where else ""
@@ -356,11 +388,11 @@ def check_gain(name: str, value: Any, where: str = "", n_arms: int | None = None
         raise InvalidGainError(message)
     checked = []
     for v in (value if is_list else [value]):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not is_number(v) or not math.isfinite(v) or abs(v) > MAX_MAGNITUDE:
             raise InvalidGainError(message)
         if v < 0:
             raise NegativeGainError(message)
-        if key in POSITIVE_GAINS and v == 0:
+        if key in POSITIVE_GAINS and v < MIN_POSITIVE:
             raise InvalidGainError(message + " (Eq. 6 divides by a virtual mass)")
         checked.append(float(v))
     return checked if is_list else checked[0]
@@ -372,27 +404,52 @@ def require(ok: bool, name: str, allowed: str, value: Any) -> None:
 
 
 def _finite(name: str, value: Any) -> None:
-    require(isinstance(value, (int, float)) and not isinstance(value, bool)
-             and math.isfinite(value), name, "a finite number", value)
+    require(is_number(value) and math.isfinite(value) and abs(value) <= MAX_MAGNITUDE,
+            name, f"a number in [-{MAX_MAGNITUDE:g}, {MAX_MAGNITUDE:g}]", value)
 
 
 def _positive(name: str, value: Any) -> None:
-    _finite(name, value)
-    require(value > 0, name, "> 0", value)
+    require(is_number(value) and math.isfinite(value)
+            and MIN_POSITIVE <= value <= MAX_MAGNITUDE,
+            name, f"a number in [{MIN_POSITIVE:g}, {MAX_MAGNITUDE:g}]", value)
 
 
 def _non_negative(name: str, value: Any) -> None:
-    _finite(name, value)
-    require(value >= 0, name, ">= 0", value)
+    require(is_number(value) and math.isfinite(value) and 0 <= value <= MAX_MAGNITUDE,
+            name, f"a number in [0, {MAX_MAGNITUDE:g}]", value)
+
+
+def _integer(name: str, value: Any, lo: int, hi: int) -> None:
+    require(isinstance(value, int) and not isinstance(value, bool) and lo <= value <= hi,
+            name, f"an integer in [{lo}, {hi}]", value)
+
+
+def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
+    require(isinstance(value, str) and value in allowed, name,
+            " or ".join(repr(a) for a in allowed), value)
+
+
+def _numbers(name: str, value: Any, n: int | None, what: str) -> None:
+    """A tuple of `n` numbers (any length >= 1 when n is None), each then checked."""
+    ok = isinstance(value, (tuple, list)) and (len(value) == n if n else len(value) >= 1)
+    require(ok and all(is_number(v) for v in value), name, what, value)
 
 
 def validate(s: Scenario) -> None:
-    """Refuses values that cannot describe the physical system, naming the field."""
+    """Refuses values that cannot describe the physical system, naming the field.
+
+    Types are checked before any arithmetic, so a string, a bool or a list where a number
+    goes is refused by name rather than failing later in a formula.
+    """
     for name in ("size", "mass", "inertia"):
         _positive(f"base.{name}", getattr(s.base, name))
     arms = s.arms
-    require(arms.n_links >= 1, "arms.links", "at least one link", arms.n_links)
-    require(arms.n_arms == 2, "arms.mount_points", "exactly two arms", arms.n_arms)
+    require(isinstance(arms.links, tuple) and len(arms.links) >= 1
+            and all(isinstance(l, Link) for l in arms.links), "arms.links",
+            "at least one [[arms.links]] table", arms.links)
+    require(len(arms.links) <= 10, "arms.links", "at most 10 links", len(arms.links))
+    require(isinstance(arms.mount_points, tuple) and len(arms.mount_points) == 2,
+            "arms.mount_points", "exactly two arms: [[x1, y1], [x2, y2]] (m)", arms.mount_points)
     for i, link in enumerate(arms.links):
         p = f"arms.links[{i}]"
         _positive(f"{p}.mass", link.mass)
@@ -406,22 +463,26 @@ def validate(s: Scenario) -> None:
         require(link.inertia_about_joint > bound, f"{p}.inertia_about_joint",
                  f"> m d^2 = {bound:.4g} kg m^2 for its centre of mass at "
                  f"d = {link.com_distance:.4g} m", link.inertia_about_joint)
+        require(link.inertia_about_com >= MIN_POSITIVE, f"{p}.inertia_about_joint",
+                f"at least {MIN_POSITIVE:g} kg m^2 above m d^2 (MuJoCo refuses a body "
+                "without inertia)", link.inertia_about_joint)
     for k, point in enumerate(arms.mount_points):
-        require(len(point) == 2, f"arms.mount_points[{k}]", "an (x, y) pair", point)
+        _numbers(f"arms.mount_points[{k}]", point, 2, "an [x, y] pair of numbers (m)")
         for v in point:
             _finite(f"arms.mount_points[{k}]", v)
-    require(len(arms.joint_angles_deg) == arms.n_arms, "arms.joint_angles_deg",
-             f"one list per arm ({arms.n_arms})", len(arms.joint_angles_deg))
+    require(isinstance(arms.joint_angles_deg, tuple)
+            and len(arms.joint_angles_deg) == arms.n_arms, "arms.joint_angles_deg",
+            f"one list of angles per arm ({arms.n_arms})", arms.joint_angles_deg)
     for k, angles in enumerate(arms.joint_angles_deg):
-        require(len(angles) == arms.n_links, f"arms.joint_angles_deg[{k}]",
-                 f"{arms.n_links} angles (one per link)", angles)
+        _numbers(f"arms.joint_angles_deg[{k}]", angles, arms.n_links,
+                 f"a list of {arms.n_links} numbers (deg, one per link)")
         for v in angles:
             _finite(f"arms.joint_angles_deg[{k}]", v)
     for name in ("height", "mass", "inertia"):
         _positive(f"plate.{name}", getattr(s.plate, name))
     if s.plate.thickness is not None:
         _positive("plate.thickness", s.plate.thickness)
-    require(s.plate.plate_thickness > 0, "plate.inertia",
+    require(s.plate.plate_thickness >= MIN_POSITIVE, "plate.inertia",
              f"> m h^2 / 12 = {s.plate.mass * s.plate.height**2 / 12:.4g} kg m^2 "
              "(or give plate.thickness)", s.plate.inertia)
     _positive("spring.rest_length", s.spring.rest_length)
@@ -431,11 +492,13 @@ def validate(s: Scenario) -> None:
     _positive("target.inertia", s.target.inertia)
     if s.target.side is not None:
         _positive("target.side", s.target.side)
+    require(s.target.target_side >= MIN_POSITIVE, "target.inertia",
+            "a value that gives the target a side > 0", s.target.inertia)
     _non_negative("target.initial_gap", s.target.initial_gap)
     for name in ("vx_cm_s", "vy_cm_s", "rate_deg_s"):
         _finite(f"target_motion.{name}", getattr(s.target_motion, name))
     c = s.contact
-    require(c.law in ("penalty", "mjx"), "contact.law", "'penalty' or 'mjx'", c.law)
+    _choice("contact.law", c.law, ("penalty", "mjx"))
     _positive("contact.stiffness", c.stiffness)
     _finite("contact.exponent", c.exponent)
     require(1.0 <= c.exponent <= 3.0, "contact.exponent", "[1, 3]", c.exponent)
@@ -443,38 +506,50 @@ def validate(s: Scenario) -> None:
     _positive("contact.damping_depth", c.damping_depth)
     _non_negative("contact.friction", c.friction)
     _positive("contact.friction_velocity", c.friction_velocity)
-    require(len(c.solref) == 2, "contact.solref", "two numbers", c.solref)
-    require(len(c.solimp) == 3, "contact.solimp", "three numbers", c.solimp)
-    require(isinstance(c.solver_iterations, int) and c.solver_iterations >= 1,
-             "contact.solver_iterations", "an integer >= 1", c.solver_iterations)
+    # MuJoCo's standard solref form (timeconst, dampratio), both > 0 (the negative
+    # "direct" form is not supported here), and solimp (dmin, dmax, width) with the
+    # impedances inside (0, 1) and a width > 0 (MuJoCo's documented ranges).
+    solref_form = "[timeconst, dampratio], both numbers > 0 (s, -)"
+    _numbers("contact.solref", c.solref, 2, solref_form)
+    for v in c.solref:
+        require(math.isfinite(v) and MIN_POSITIVE <= v <= MAX_MAGNITUDE, "contact.solref",
+                solref_form, c.solref)
+    solimp_form = "[dmin, dmax, width] with 0 < dmin, dmax < 1 and width > 0 (m)"
+    _numbers("contact.solimp", c.solimp, 3, solimp_form)
+    require(all(math.isfinite(v) for v in c.solimp) and 0 < c.solimp[0] < 1
+            and 0 < c.solimp[1] < 1 and MIN_POSITIVE <= c.solimp[2] <= MAX_MAGNITUDE,
+            "contact.solimp", solimp_form, c.solimp)
+    _integer("contact.solver_iterations", c.solver_iterations, 1, MAX_SOLVER_ITERATIONS)
     for section in ("impedance", "base_pd"):
         values = getattr(s, section)
         for f_ in dataclasses.fields(values):
             check_gain(f"{section}.{f_.name}", getattr(values, f_.name))
     ctl = s.controller
-    require(ctl.variant in ("paper", "reaction_aware"), "controller.variant",
-             "'paper' or 'reaction_aware'", ctl.variant)
+    _choice("controller.variant", ctl.variant, ("paper", "reaction_aware"))
     _non_negative("controller.pinv_damping", ctl.pinv_damping)
-    require(isinstance(ctl.period_steps, int) and ctl.period_steps >= 1,
-             "controller.period_steps", "an integer >= 1", ctl.period_steps)
+    _integer("controller.period_steps", ctl.period_steps, 1, MAX_STEP_COUNT)
     require(isinstance(ctl.base_thrusters, bool), "controller.base_thrusters",
              "true or false", ctl.base_thrusters)
     sim = s.simulation
-    _positive("simulation.dt", sim.dt)
-    require(sim.dt <= 0.01, "simulation.dt", "<= 0.01 s (the plate spring's period is 21 ms)",
-             sim.dt)
-    _positive("simulation.duration", sim.duration)
+    require(is_number(sim.dt) and math.isfinite(sim.dt) and MIN_DT <= sim.dt <= MAX_DT,
+            "simulation.dt", f"a number in [{MIN_DT:g}, {MAX_DT:g}] s (the plate spring's "
+            "period is 21 ms)", sim.dt)
+    check_duration("simulation.duration", sim.duration, sim.dt)
     for name in ("chunk_steps", "log_every"):
-        v = getattr(sim, name)
-        require(isinstance(v, int) and v >= 1, f"simulation.{name}", "an integer >= 1", v)
+        _integer(f"simulation.{name}", getattr(sim, name), 1, MAX_STEP_COUNT)
     r = s.requirements
     for f_ in dataclasses.fields(r):
         _positive(f"requirements.{f_.name}", getattr(r, f_.name))
-    require(len(s.cost.reference_scales) == 7, "cost.reference_scales",
-             "seven numbers (Eq. 16)", s.cost.reference_scales)
-    require(len(s.cost.relevance) == 7, "cost.relevance", "seven numbers (Eq. 16)",
-             s.cost.relevance)
+    _numbers("cost.reference_scales", s.cost.reference_scales, 7, "seven numbers (Eq. 16)")
+    _numbers("cost.relevance", s.cost.relevance, 7, "seven numbers (Eq. 16)")
     for i, v in enumerate(s.cost.reference_scales):
         _positive(f"cost.reference_scales[{i}]", v)
     for i, v in enumerate(s.cost.relevance):
         _non_negative(f"cost.relevance[{i}]", v)
+
+
+def check_duration(name: str, value: Any, dt: float) -> float:
+    """A simulated duration: finite, at least one time step `dt`, at most MAX_DURATION."""
+    require(is_number(value) and math.isfinite(value) and dt <= value <= MAX_DURATION,
+            name, f"a number of seconds in [{dt:g} (one time step), {MAX_DURATION:g}]", value)
+    return float(value)

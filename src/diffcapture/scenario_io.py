@@ -39,6 +39,12 @@ def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
                 raise ScenarioError(f"{name} = {value!r} is out of range: allowed a number")
             value = float(value)
         kwargs[key] = value
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [k for k in required if k not in kwargs]
+    if missing:
+        raise ScenarioError(f"{where}: missing key {missing[0]}: a table here needs "
+                            f"{', '.join(required)}")
     return cls(**kwargs)
 
 
@@ -87,20 +93,33 @@ def read_toml_file(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(path.read_text("utf-8"))
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{path}: not a UTF-8 text file (byte {err.start}): a TOML "
+                            "file is UTF-8 text") from None
     except OSError as err:
-        raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
+        raise ScenarioError(f"{path}: cannot read: {err.strerror or err}") from None
 
 
 def parse_override(text: str) -> dict[str, Any]:
     """`section.key=value` (value in TOML syntax) as a nested dict for scenario_from_dict."""
+    form = "expected section.key=value on one line, the value in TOML syntax"
     if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise ScenarioError(f"override {text!r}: expected section.key=value")
+        raise ScenarioError(f"--set {text!r}: {form}")
+    if any(ch in text for ch in "\n\r\x00"):
+        raise ScenarioError(f"--set {text!r}: a value spans several lines: {form}")
     dotted, raw = text.split("=", 1)
-    section, key = dotted.strip().split(".", 1)
+    section, key = (part.strip() for part in dotted.strip().split(".", 1))
+    raw = raw.strip()
+    if not section or not key or not raw:
+        raise ScenarioError(f"--set {text!r}: {form}")
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        parsed = tomllib.loads(f"v = {raw}")
+        value = parsed["v"]
     except tomllib.TOMLDecodeError:
-        value = raw.strip()
+        value = raw  # a bare word: the fields that take names (contact.law) accept it
+    else:
+        if set(parsed) != {"v"}:
+            raise ScenarioError(f"--set {text!r}: {form}")
     return {section: {key: value}}
 
 

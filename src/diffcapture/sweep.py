@@ -49,9 +49,10 @@ class GridResult:
 
 
 def min_margin(evaluation: Evaluation) -> np.ndarray:
-    """The smallest requirement margin per element (-inf where diverged)."""
-    m = np.min(np.stack([evaluation.margins[k] for k in REQUIREMENTS]), axis=0)
-    return np.where(evaluation.diverged, -np.inf, m)
+    """The smallest margin of the judged requirements per element (NaN where diverged)."""
+    judged = [k for k in REQUIREMENTS if k not in evaluation.not_judged]
+    m = np.min(np.stack([evaluation.margins[k] for k in judged]), axis=0)
+    return np.where(evaluation.diverged, np.nan, m)
 
 
 def run_grid(grid: GainGrid, scenario: Scenario, *, duration: float | None = None,

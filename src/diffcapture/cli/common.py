@@ -42,6 +42,91 @@ def floats(text: str) -> list[float]:
         raise ScenarioError(f"{text!r}: expected comma-separated numbers") from None
 
 
+# Most simulated steps per rollout a command runs without --max-steps: the paper's 60 s
+# at the default 2 ms is 30 000 steps; 200 000 (400 s at 2 ms) leaves room for longer or
+# finer studies, while a typo in simulation.dt or --duration (dt = 1e-6 s is 6e7 steps
+# for 60 s, days of CPU time for a grid) is refused before anything is compiled.
+DEFAULT_MAX_STEPS = 200_000
+# Most rollouts a chunk may hold, and most cells of a --fine map.
+MAX_BATCH_LIMIT = 1_000_000
+
+
+def add_safety_arguments(p: argparse.ArgumentParser, *, duration: bool = True) -> None:
+    """--force, --max-steps and --allow-short, shared by every job that simulates."""
+    p.add_argument("--force", action="store_true",
+                   help="overwrite files in --out that this tool did not write")
+    p.add_argument("--max-steps", type=int, metavar="N", default=None,
+                   help=f"allow rollouts of up to N steps (default {DEFAULT_MAX_STEPS})")
+    if duration:
+        p.add_argument("--allow-short", action="store_true",
+                       help="run a duration shorter than requirements.hold_time; "
+                            "requirement 5 (hold) is then reported as not judged")
+
+
+def check_number(name: str, value, *, lo: float | None = None, hi: float | None = None,
+                 integer: bool = False, lo_open: bool = False):
+    """A command-line number: finite, an integer if asked, inside [lo, hi] (lo excluded
+    with lo_open); refused by name with the allowed range."""
+    import math
+
+    kind = "an integer" if integer else "a number"
+    lo_text = "-inf" if lo is None else f"{lo:g}"
+    hi_text = "inf" if hi is None else f"{hi:g}"
+    allowed = f"{kind} in {'(' if lo_open else '['}{lo_text}, {hi_text}]"
+    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
+          and math.isfinite(value) and (not integer or float(value).is_integer())
+          and (lo is None or (value > lo if lo_open else value >= lo))
+          and (hi is None or value <= hi))
+    if not ok:
+        raise ScenarioError(f"{name} = {value!r} is out of range: allowed {allowed}")
+    return value
+
+
+def run_duration(args, scenario, duration=None) -> float:
+    """The simulated seconds of a job (--duration or the scenario's), checked: finite,
+    at least one step, within the step budget, and no shorter than the hold time unless
+    --allow-short."""
+    from diffcapture.scenario import check_duration
+
+    given = getattr(args, "duration", None) if duration is None else duration
+    name = "--duration" if given is not None else "simulation.duration"
+    value = scenario.simulation.duration if given is None else given
+    value = check_duration(name, value, scenario.simulation.dt)
+    steps = int(round(value / scenario.simulation.dt))
+    budget = DEFAULT_MAX_STEPS
+    if getattr(args, "max_steps", None) is not None:
+        budget = check_number("--max-steps", args.max_steps, lo=1, integer=True)
+    if steps > budget:
+        raise ScenarioError(
+            f"{name} = {value:g} s at simulation.dt = {scenario.simulation.dt:g} s is "
+            f"{steps} steps per rollout: allowed at most {budget} (pass --max-steps "
+            f"{steps} to run it)")
+    hold = scenario.requirements.hold_time
+    if value < hold and not getattr(args, "allow_short", False):
+        raise ScenarioError(
+            f"{name} = {value:g} s is shorter than requirements.hold_time = {hold:g} s, so "
+            "requirement 5 (hold) cannot be judged: allowed >= the hold time, or pass "
+            "--allow-short to run it with requirement 5 reported as not judged")
+    return value
+
+
+def short_of_hold(scenario, duration: float) -> bool:
+    return duration < scenario.requirements.hold_time
+
+
+def out_folder(args, names) -> Path:
+    """--out checked before any work: a folder (or one that can be created), and none of
+    `names` a file the tool did not write there, unless --force."""
+    from diffcapture.outputs import check_output_folder
+
+    return check_output_folder(args.out, names, force=getattr(args, "force", False))
+
+
+def check_max_batch(args) -> None:
+    if getattr(args, "max_batch", None) is not None:
+        check_number("--max-batch", args.max_batch, lo=1, hi=MAX_BATCH_LIMIT, integer=True)
+
+
 def add_batch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S",
                    help="simulated seconds per rollout (default: the scenario's, 60 s)")
@@ -53,6 +138,7 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--part", metavar="I/N",
                    help="compute only chunks c with c %% N == I, for N hosts or jobs sharing "
                         "--out; 'auto' takes I and N from jax.distributed (docs/scaling.md)")
+    add_safety_arguments(p)
 
 
 def _part(args):
@@ -148,11 +234,20 @@ def progress_bar(args, label):
 
 
 def chunk_cache(args, out: Path):
-    chunks = out / "chunks"
-    if args.no_resume and chunks.exists():
-        import shutil
+    """out/chunks; with --no-resume, the chunk files the tool wrote there are removed
+    first (files it did not write are kept, and named)."""
+    import sys
 
-        shutil.rmtree(chunks)
+    from diffcapture.outputs import OutputPathError
+
+    chunks = out / "chunks"
+    if chunks.exists() and not chunks.is_dir():
+        raise OutputPathError(f"{chunks}: is a file where the chunk folder goes; move it away")
+    if args.no_resume and chunks.exists():
+        from diffcapture.outputs import remove_written_tree
+
+        for p in remove_written_tree(chunks):
+            print(f"--no-resume: kept {p} (not written by this tool)", file=sys.stderr)
     return chunks
 
 

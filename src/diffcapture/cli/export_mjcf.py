@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from diffcapture.cli.common import add_scenario_arguments, scenario_from_args
+from diffcapture.errors import ScenarioError
 
 
 def register(sub) -> None:
@@ -16,7 +17,13 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from diffcapture.mjcf import export_mjcf
+    from diffcapture.outputs import check_output_file
 
-    export_mjcf(scenario_from_args(args), args.path)
+    scenario = scenario_from_args(args)
+    check_output_file(args.path, "export-mjcf")
+    try:
+        export_mjcf(scenario, args.path)
+    except ValueError as err:  # MuJoCo's compiler refusing a value validation let through
+        raise ScenarioError(f"MuJoCo cannot compile the scenario's model: {err}") from None
     print(f"wrote {args.path}")
     return 0

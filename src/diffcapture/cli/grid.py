@@ -3,11 +3,13 @@ and its best set."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
 from diffcapture.cli.common import (DEFAULT_GRID_DIR, add_batch_arguments,
-                                    add_scenario_arguments, chunk_cache, progress_bar,
-                                    run_in_parts, scenario_from_args)
+                                    add_scenario_arguments, check_max_batch, chunk_cache,
+                                    out_folder, progress_bar, run_duration, run_in_parts,
+                                    scenario_from_args, short_of_hold)
+
+GRID_FILES = ("grid.csv", "grid.md", "best.toml", "summary.json")
 
 
 def register(sub) -> None:
@@ -25,19 +27,26 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from diffcapture.evaluation import without_judging
     from diffcapture.grids import load_grid, table2_grid
     from diffcapture.reports.sweeps import write_grid_outputs
     from diffcapture.sweep import run_grid
 
     scenario = scenario_from_args(args)
     grid = load_grid(args.grid, scenario) if args.grid else table2_grid(scenario)
-    out = Path(args.out)
+    duration = run_duration(args, scenario)
+    check_max_batch(args)
+    out = out_folder(args, GRID_FILES)
     cache = chunk_cache(args, out)
     res = run_in_parts(args, lambda part: run_grid(
-        grid, scenario, duration=args.duration, max_batch=args.max_batch, cache_dir=cache,
+        grid, scenario, duration=duration, max_batch=args.max_batch, cache_dir=cache,
         progress=progress_bar(args, "grid"), part=part))
     if res is None:
         return 0
+    if short_of_hold(scenario, duration):
+        res.evaluation = without_judging(res.evaluation, ("hold",))
+        print(f"requirement 5 (hold) not judged: {duration:g} s is shorter than the "
+              f"hold time {scenario.requirements.hold_time:g} s")
     summary = write_grid_outputs(res, scenario, out)
     print(f"{summary['n_passed']} of {summary['n_sets']} gain sets met every requirement "
           f"({summary['n_diverged']} diverged); {res.wall_s:.1f} s wall")
@@ -48,6 +57,8 @@ def run(args) -> int:
         print(f"best set: {summary['best']['set']} (J = {summary['best']['J']:.4g}) "
               f"-> {out / 'best.toml'}")
     else:
-        print("no set met every requirement: no best.toml written")
+        print("no set met every requirement: no best.toml written"
+              + (f" (an earlier {out / 'best.toml'} is kept)" if (out / "best.toml").exists()
+                 else ""))
     print(f"wrote {out / 'grid.csv'}, {out / 'grid.md'}, {out / 'summary.json'}")
     return 0

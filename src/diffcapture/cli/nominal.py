@@ -8,13 +8,17 @@ grid and tune jobs write as best.toml) and `--gain name=value` overrides, in tha
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import replace
 
-from diffcapture.cli.common import GRID_BEST, add_scenario_arguments, scenario_from_args
+from diffcapture.cli.common import (GRID_BEST, add_safety_arguments, add_scenario_arguments,
+                                    out_folder, run_duration, scenario_from_args,
+                                    short_of_hold)
 from diffcapture.errors import ScenarioError
+
+# Fewest logged samples the figures of a run need (a line needs two points).
+MIN_LOGGED_SAMPLES = 2
 
 DEFAULT_OUT = "runs/nominal"
 
@@ -58,6 +62,7 @@ def register(subparsers) -> None:
                    help="contact law (default contact.law)")
     p.add_argument("--platform", choices=("cpu", "default"), default="cpu",
                    help="where to run: cpu (default) or JAX's default device (a GPU if any)")
+    add_safety_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -67,14 +72,13 @@ def run(args) -> int:
     from diffcapture.gains_io import (default_gain_tables, merge_gain_tables,
                                       parse_gain_override, read_gain_tables)
     from diffcapture.nominal import requirement_rows, run_nominal
-    from diffcapture.reports.nominal import format_table, write_outputs
+    from diffcapture.evaluation import without_judging
+    from diffcapture.reports.nominal import format_table, output_names, write_outputs
 
     t_start = time.perf_counter()
     s = scenario_from_args(args)
-    if args.duration is not None:
-        if not (math.isfinite(args.duration) and args.duration > 0):
-            raise ScenarioError(f"--duration = {args.duration!r} is out of range: allowed > 0")
-        s = s.replace(simulation=replace(s.simulation, duration=float(args.duration)))
+    duration = run_duration(args, s)
+    s = s.replace(simulation=replace(s.simulation, duration=duration))
     if args.contact is not None:
         s = s.replace(contact=replace(s.contact, law=args.contact))
     gains_path = args.gains
@@ -84,12 +88,32 @@ def run(args) -> int:
     tables = (read_gain_tables(gains_path, s) if gains_path else default_gain_tables(s))
     for text in args.gain_overrides:
         tables = merge_gain_tables(tables, parse_gain_override(text), s, f"--gain {text}")
+    samples = s.n_steps // s.simulation.log_every
+    if samples < MIN_LOGGED_SAMPLES:
+        raise ScenarioError(
+            f"simulation.log_every = {s.simulation.log_every} leaves {samples} logged "
+            f"sample(s) in {s.n_steps} steps ({duration:g} s): allowed at most "
+            f"{max(s.n_steps // MIN_LOGGED_SAMPLES, 1)} steps for the figures' "
+            f"{MIN_LOGGED_SAMPLES} samples, or a longer --duration")
+    out_folder(args, output_names())
     device = jax.devices("cpu")[0] if args.platform == "cpu" else jax.devices()[0]
     print(f"nominal: {s.simulation.duration:g} s on {device.platform} "
           f"({device.device_kind}), compiling...", file=sys.stderr, flush=True)
     bundle, result, ev, timings = run_nominal(
         s, tables, device=device, progress=_progress_printer(s.simulation.duration, s.n_steps))
-    summary = write_outputs(args.out, bundle, result, ev, tables, device, timings)
+    if short_of_hold(s, duration):
+        ev = without_judging(ev, ("hold",))
+    from pathlib import Path
+
+    from diffcapture.outputs import remove_written_tree
+
+    created = not Path(args.out).exists()
+    try:
+        summary = write_outputs(args.out, bundle, result, ev, tables, device, timings)
+    except BaseException:
+        if created:  # leave no half-written folder behind
+            remove_written_tree(args.out)
+        raise
     print(format_table(requirement_rows(result, ev, s), ev))
     print(f"wall time {time.perf_counter() - t_start:.1f} s (simulation "
           f"{timings['simulate_s']:.1f} s incl. compile, outputs {timings['outputs_s']:.1f} s), "

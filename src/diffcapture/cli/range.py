@@ -7,9 +7,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from diffcapture.cli.common import (DEFAULT_GRID_DIR, DEFAULT_RANGE_DIR, GRID_BEST,
-                                    add_batch_arguments, add_scenario_arguments, chunk_cache,
-                                    duration_words, progress_bar, run_in_parts,
-                                    scenario_from_args)
+                                    MAX_BATCH_LIMIT, add_batch_arguments,
+                                    add_scenario_arguments, check_max_batch, check_number,
+                                    chunk_cache, duration_words, out_folder, progress_bar,
+                                    run_duration, run_in_parts, scenario_from_args,
+                                    short_of_hold)
+
+RANGE_FILES = ("table3.csv", "table3.md", "table3_summary.json")
+MAP_FILES = ("map.csv", "map.md", "map_summary.json", "map_verdict.png", "map_margin.png")
 
 
 def register(sub) -> None:
@@ -61,19 +66,36 @@ def run(args) -> int:
     from diffcapture.batch import estimate_seconds
     from diffcapture.conditions import fine_layout, table3_layout
     from diffcapture.plots.maps import plot_maps
+    from diffcapture.reports.common import record_files
     from diffcapture.reports.sweeps import write_applicability_outputs
     from diffcapture.sweep import run_applicability
 
+    from diffcapture.evaluation import without_judging
+
     scenario = scenario_from_args(args)
     sets = _gain_sets(args, scenario)
-    out = Path(args.out)
+    duration = run_duration(args, scenario)
+    check_max_batch(args)
+    if args.fine:
+        for name, v in zip(("--fine N", "--fine M"), args.fine):
+            check_number(name, v, lo=1, hi=10_000, integer=True)
+        check_number("--directions", args.directions, lo=1, hi=10_000, integer=True)
+        check_number("--direction-span", args.direction_span, lo=0, hi=180)
+        cells = args.fine[0] * args.fine[1] * args.directions * len(sets)
+        check_number("--fine N x M x --directions x gain sets", cells, hi=MAX_BATCH_LIMIT,
+                     integer=True)
+    out = out_folder(args, RANGE_FILES + (MAP_FILES if args.fine else ()))
     cache = chunk_cache(args, out)
-    duration = args.duration or scenario.simulation.duration
+    short = short_of_hold(scenario, duration)
     res = run_in_parts(args, lambda part: run_applicability(
         sets, scenario, table3_layout(), duration=duration, max_batch=args.max_batch,
         cache_dir=cache, progress=progress_bar(args, "table 3"), part=part))
     if res is None:
         return 0
+    if short:
+        res.evaluation = without_judging(res.evaluation, ("hold",))
+        print(f"requirement 5 (hold) not judged: {duration:g} s is shorter than the "
+              f"hold time {scenario.requirements.hold_time:g} s")
     summary = write_applicability_outputs(res, scenario, out, stem="table3")
     for label, n in summary["n_passed"].items():
         print(f"{label}: {n} of {summary['n_states']} Table 3 cells pass")
@@ -92,7 +114,10 @@ def run(args) -> int:
             cache_dir=cache, progress=progress_bar(args, "map"), part=part))
         if fine is None:
             return 0
+        if short:
+            fine.evaluation = without_judging(fine.evaluation, ("hold",))
         write_applicability_outputs(fine, scenario, out, stem="map")
+        record_files(out / name for name in MAP_FILES)
         written = plot_maps(fine, out)
         print("wrote " + ", ".join(str(p) for p in [out / "map.csv", *written]))
     return 0

@@ -19,10 +19,12 @@ def register(sub) -> None:
 def run(args) -> int:
     from diffcapture.scenario_io import scenario_to_toml
 
+    from diffcapture.outputs import check_output_file, write_text_file
+
     text = scenario_to_toml(scenario_from_args(args))
     if args.write:
-        with open(args.write, "w") as fh:
-            fh.write(text)
+        check_output_file(args.write, "--write")
+        write_text_file(args.write, text, record=False)
         print(f"wrote {args.write}")
     else:
         print(text)

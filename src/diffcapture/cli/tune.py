@@ -3,9 +3,12 @@ from one or many starts, on the nominal target state or a robust set of them."""
 
 from __future__ import annotations
 
-from pathlib import Path
 
-from diffcapture.cli.common import GRID_BEST, add_scenario_arguments, floats, scenario_from_args
+from diffcapture.cli.common import (GRID_BEST, add_safety_arguments, add_scenario_arguments,
+                                    check_number, floats, out_folder, run_duration,
+                                    scenario_from_args)
+
+TUNE_FILES = ("history.csv", "best.toml", "summary.json", "J_vs_iteration.png")
 from diffcapture.errors import ScenarioError
 from diffcapture.scenario import require
 from diffcapture.tune_options import GRADIENT_MODES, SCHEDULES, TuneOptions
@@ -61,6 +64,7 @@ def register(subparsers) -> None:
                         "its J under the same objective is drawn as a line on the plot and "
                         "reported in summary.json")
     add_scenario_arguments(p)
+    add_safety_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -94,6 +98,16 @@ def run(args) -> int:
     from diffcapture.tune import Tuner, parse_start, perturbed_starts
 
     scenario = scenario_from_args(args)
+    check_number("--iterations", args.iterations, lo=1, hi=1_000_000, integer=True)
+    if args.starts is not None:
+        check_number("--starts", args.starts, lo=1, hi=100_000, integer=True)
+    if args.robust_samples is not None:
+        check_number("--robust-samples", args.robust_samples, lo=1, hi=1_000_000,
+                     integer=True)
+    check_number("--spread", args.spread, lo=0, hi=10)
+    if args.chunk_steps is not None:
+        check_number("--chunk-steps", args.chunk_steps, lo=1, hi=10**6, integer=True)
+    run_duration(args, scenario)
     options = TuneOptions(
         iterations=args.iterations, learning_rate=args.lr, schedule=args.schedule,
         final_lr_fraction=args.final_lr_fraction, clip_norm=args.clip, per_arm=args.per_arm,
@@ -117,8 +131,7 @@ def run(args) -> int:
            else as_batch(nominal_state(scenario, dtype), dtype))
     space.encode(jax.device_get(starts))  # refuses bad starts before any compile
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_folder(args, TUNE_FILES)
     bundle = build_model(scenario)
     tuner = Tuner(bundle, options)
     n_ics = int(ics.vx.shape[0])
@@ -134,6 +147,7 @@ def run(args) -> int:
               f"pass fraction {np.max(m['pass_fraction']):.2f}", flush=True)
 
     result = tuner.run(starts, ics, progress)
+    out.mkdir(parents=True, exist_ok=True)
     for msg in result.messages:
         if msg:
             print(msg)

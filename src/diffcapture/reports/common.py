@@ -4,12 +4,13 @@ and the device a result came from."""
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Any, Mapping
 
 import jax
 import numpy as np
+
+from diffcapture.outputs import record_written, write_text_file
 
 
 def format_value(v: Any) -> str:
@@ -21,9 +22,15 @@ def format_value(v: Any) -> str:
 
 
 def write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, "utf-8")
-    os.replace(tmp, path)
+    """An atomic text file, recorded in its folder's manifest of files the tool wrote
+    (`outputs`): only recorded files are replaced or removed by later runs."""
+    write_text_file(path, text)
+
+
+def record_files(paths) -> None:
+    """Records files written by other means (figures, npz) in their folders' manifests."""
+    for p in paths:
+        record_written(p)
 
 
 def csv_text(rows: list[dict[str, Any]]) -> str:

@@ -19,7 +19,8 @@ from diffcapture.gains_io import gains_toml_text
 from diffcapture.mjcf import ModelBundle
 from diffcapture.nominal import requirement_rows
 from diffcapture.plots.capture import write_figures
-from diffcapture.reports.common import json_safe, write_text
+from diffcapture.plots.style import ANIMATION_FILE, FIGURE_NAMES, figure_file
+from diffcapture.reports.common import json_safe, record_files, write_text
 from diffcapture.rollout import RolloutResult
 from diffcapture.scenario import Scenario
 from diffcapture.scenario_io import scenario_to_dict
@@ -40,7 +41,7 @@ def format_table(rows: list[dict[str, Any]], ev: Evaluation, i: int = 0) -> str:
     for r in rows:
         lines.append(f"{r['requirement']:<{w[0]}}  {r['value']:<{w[1]}}  "
                      f"{r['threshold']:<{w[2]}}  {r['margin']:+7.3f}  "
-                     f"{'yes' if r['met'] else 'NO'}")
+                     f"{'not judged' if r['met'] is None else 'yes' if r['met'] else 'NO'}")
     verdict = "all requirements met" if ev.passed[i] else "requirements NOT all met"
     if ev.diverged[i]:
         verdict += " (the rollout diverged)"
@@ -130,12 +131,20 @@ def verdicts_from_trajectory(npz_path: str | Path, scenario: Scenario) -> Evalua
     return evaluate(result, scenario)
 
 
+def output_names(animation: bool = True, first_figure: int = 5) -> list[str]:
+    """The files `write_outputs` writes into its folder."""
+    names = [figure_file(first_figure + k, n) for k, n in enumerate(FIGURE_NAMES)]
+    names += [ANIMATION_FILE] if animation else []
+    return names + [TRAJECTORY_FILE, GAINS_FILE, SUMMARY_FILE]
+
+
 def write_outputs(out: str | Path, bundle: ModelBundle, result: RolloutResult,
                   ev: Evaluation, tables: Mapping[str, Any], device: jax.Device,
                   timings: dict[str, Any], *, animation: bool = True) -> dict[str, Any]:
     """Writes figures, animation, trajectory.npz, gains.toml and summary.json into out."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    record_files(out / name for name in output_names(animation))
     s = bundle.scenario
     t0 = time.perf_counter()
     log = result.log
@@ -150,5 +159,5 @@ def write_outputs(out: str | Path, bundle: ModelBundle, result: RolloutResult,
     timings["total_s"] = timings["build_s"] + timings["simulate_s"] + timings["outputs_s"]
     rows = requirement_rows(result, ev, s)
     summary = summary_dict(result, ev, s, tables, rows, device, timings)
-    (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    write_text(out / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
     return summary

@@ -12,6 +12,7 @@ import numpy as np
 from diffcapture.conditions import HEAD_ON_DEG
 from diffcapture.control import IMPEDANCE_FIELDS
 from diffcapture.evaluation import Evaluation
+from diffcapture.outputs import remove_written
 from diffcapture.gains_io import GAIN_COLUMNS, gains_toml_text, tables_from_row
 from diffcapture.reports.common import csv_text, device_info, json_default, write_text
 from diffcapture.requirements import REQUIREMENTS
@@ -43,7 +44,16 @@ _REQ_NUMBER = {name: i + 1 for i, name in enumerate(REQUIREMENTS)}
 def _failed(ev: Evaluation, i: int) -> str:
     if ev.diverged[i]:
         return "diverged"
-    return ",".join(str(_REQ_NUMBER[k]) for k in REQUIREMENTS if not ev.met[k][i])
+    return ",".join(str(_REQ_NUMBER[k]) for k in REQUIREMENTS
+                    if k not in ev.not_judged and not ev.met[k][i])
+
+
+def _not_judged_note(ev: Evaluation) -> list[str]:
+    if not ev.not_judged:
+        return []
+    names = ", ".join(f"{_REQ_NUMBER[k]} {k}" for k in ev.not_judged)
+    return ["", f"Not judged: {names} (the run is shorter than requirements.hold_time); "
+                "a pass here means every other requirement is met."]
 
 
 def grid_markdown(res: GridResult, scenario_note: str = "") -> str:
@@ -61,7 +71,7 @@ def grid_markdown(res: GridResult, scenario_note: str = "") -> str:
             cells.append(mark + ("*" if g.interpreted[i] else ""))
         ours = "✓" if ev.passed[i] else "✗"
         cells += [f"**{ours}**" if i == best else ours, _failed(ev, i) or "-",
-                  "inf" if not np.isfinite(ev.J[i]) else f"{ev.J[i]:.4g}"]
+                  f"{ev.J[i]:.4g}"]
         lines.append("| " + " | ".join(cells) + " |")
     out = [f"# Gain grid ({g.source}, {len(g)} sets)", ""]
     if scenario_note:
@@ -69,7 +79,8 @@ def grid_markdown(res: GridResult, scenario_note: str = "") -> str:
     out += lines + [""]
     out.append("failed: numbers of the Section 4.1 requirements not met (1 contact force, "
                "2 distance, 3 base motion, 4 target motion, 5 hold). Bold: the best set "
-               "(smallest Eq. 15 J among those that pass).")
+               "(smallest Eq. 15 J among those that pass). A diverged set has J = nan.")
+    out += _not_judged_note(ev)
     agree = res.agreement()
     if agree is not None:
         out.append("")
@@ -99,8 +110,9 @@ def write_grid_outputs(res: GridResult, scenario: Scenario, out_dir: str | Path)
             tables_from_row(row), f"Best gain set of `diffcapture grid` ({res.grid.source}, set {best + 1}): "
                  f"smallest Eq. 15 J = {res.evaluation.J[best]:.6g} among the "
                  f"{int(res.evaluation.passed.sum())} sets that met every requirement."))
-    elif best_path.exists():
-        best_path.unlink()  # a stale best from another grid would mislead `range`
+    elif best_path.exists() and not remove_written(best_path):
+        # a stale best of ours would mislead `range`; a file the tool did not write stays
+        print(f"note: {best_path} was not written by this tool and is left as it is")
     ev = res.evaluation
     steps = int(round(res.run.result.duration / scenario.simulation.dt))
     computed = len(res.run.computed_chunks)
@@ -110,6 +122,7 @@ def write_grid_outputs(res: GridResult, scenario: Scenario, out_dir: str | Path)
         "duration_s": res.run.result.duration,
         "n_passed": int(ev.passed.sum()),
         "n_diverged": int(ev.diverged.sum()),
+        "not_judged": list(ev.not_judged),
         "best": None if best is None else {"set": best + 1, "J": float(ev.J[best]),
                                            "gains": res.grid.row(best)},
         "agreement": res.agreement(),
@@ -171,6 +184,7 @@ def table3_markdown(res: ApplicabilityResult) -> str:
             out += ["", f"{n_ok} of {passed[g, di].size} initial states pass.", ""]
     out.append("✗ n,m: the numbers of the Section 4.1 requirements not met (1 contact "
                "force, 2 distance, 3 base motion, 4 target motion, 5 hold).")
+    out += _not_judged_note(res.evaluation)
     return "\n".join(out) + "\n"
 
 
@@ -190,6 +204,7 @@ def write_applicability_outputs(res: ApplicabilityResult, scenario: Scenario,
         "n_passed": {l: int(passed[g].sum()) for g, l in enumerate(res.labels)},
         "n_states": len(res.layout),
         "n_diverged": int(res.evaluation.diverged.sum()),
+        "not_judged": list(res.evaluation.not_judged),
         "duration_s": res.run.result.duration,
         "key": res.run.key,
         "chunks": {"n": res.run.layout.n_chunks, "size": res.run.layout.size,

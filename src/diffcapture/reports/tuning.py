@@ -4,6 +4,7 @@ best.toml."""
 from __future__ import annotations
 
 import csv
+import io
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -15,6 +16,7 @@ import numpy as np
 from diffcapture.conditions import TargetInitialState
 from diffcapture.gains_io import gains_toml_text, tables_from_gains
 from diffcapture.plots.tuning import plot_history
+from diffcapture.reports.common import record_files, write_text
 from diffcapture.scenario import Scenario
 from diffcapture.scenario_io import scenario_to_dict
 from diffcapture.tune import TuneResult
@@ -23,10 +25,11 @@ from diffcapture.tune import TuneResult
 def write_history_csv(result: TuneResult, path: str | Path) -> None:
     """One row per (iteration, start) that was evaluated (`TuneResult.rows`)."""
     rows = result.rows()
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["iteration"])
-        writer.writeheader()
-        writer.writerows(rows)
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]) if rows else ["iteration"])
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text(Path(path), buf.getvalue())
 
 
 def write_tune_outputs(out: Path, result: TuneResult, scenario: Scenario, *,
@@ -40,6 +43,7 @@ def write_tune_outputs(out: Path, result: TuneResult, scenario: Scenario, *,
     n_ics = int(ics.vx.shape[0])
     dtype = ics.vx.dtype
     write_history_csv(result, out / "history.csv")
+    record_files([out / "J_vs_iteration.png"])
     plot_history(result, out / "J_vs_iteration.png",
                  reference["J"] if reference else None)
     i = result.best_start
@@ -63,18 +67,18 @@ def write_tune_outputs(out: Path, result: TuneResult, scenario: Scenario, *,
     }
     if i < 0:
         summary["best"] = None
-        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+        write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
         return summary
     best = result.metrics_at(i, int(result.best_iteration[i]))
     first = result.metrics_at(i, 0)
     summary["best"] = best
     summary["best"]["initial_J"] = first["J"]
     summary["best"]["initial_loss"] = first["loss"]
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
     comment = (f"Gains tuned by `diffcapture tune` (start {i}, iteration {best['iteration']}).\n"
                f"J = {best['J']:.6g} (from {first['J']:.6g}), penalty = {best['penalty']:.6g}, "
                f"over {n_ics} target initial state(s), {duration:g} s.\n"
                "Load with --scenario (shared gains) or as a gains file.")
-    (out / "best.toml").write_text(gains_toml_text(tables_from_gains(result.best_gains()),
-                                                    comment))
+    write_text(out / "best.toml", gains_toml_text(tables_from_gains(result.best_gains()),
+                                                  comment))
     return summary
