@@ -21,7 +21,7 @@ LAYERS = (
     "mjx_compat", "mjcf", "jacobians", "contact", "control",
     "signals", "conditions", "rollout",
     "requirements", "cost", "evaluation",
-    "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal",
+    "gains_io", "grids", "chunk_store", "batch", "sweep", "objective", "tune", "nominal",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.scene", "plots.capture",
     "plots.maps", "plots.tuning",

@@ -142,7 +142,7 @@ def run(tmp_path_factory):
 
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
-        rc = cli.main(["nominal", "--out", str(out), "--duration", str(DURATION),
+        rc = cli.main(["nominal", "--out", str(out), "--duration", str(DURATION), "--allow-short",
                        "--set", f"simulation.log_every={LOG_EVERY}"])
     assert rc == 0
     summary = json.loads((out / nominal_files.SUMMARY_FILE).read_text())

@@ -243,7 +243,13 @@ def test_diverged_element_is_marked_and_changes_nothing_else(scenario, uninterru
     run = run_batch(scenario, gains, ics, duration=DURATION, max_batch=MAX_BATCH)
     assert run.result.diverged.tolist() == [False, True]
     ev = evaluate(run.result, scenario)
-    assert not ev.passed[1] and ev.J[1] == np.inf
+    # A diverged element's metrics describe a frozen state: NaN, and when it diverged.
+    assert not ev.passed[1] and np.isnan(ev.J[1]) and np.isnan(ev.terms[1]).all()
+    assert all(np.isnan(ev.margins[k][1]) for k in ev.margins)
+    assert 0.0 < ev.diverged_at[1] <= DURATION and np.isnan(ev.diverged_at[0])
+    row = ev.rows()[1]
+    assert row["diverged"] and row["diverged_at"] == ev.diverged_at[1]
+    assert np.isnan(row["J"]) and np.isnan(ev.rows()[0]["diverged_at"])
     for k, v in run.result.accumulators.items():
         np.testing.assert_array_equal(v[0], res.run.result.accumulators[k][0], err_msg=k)
 
@@ -276,7 +282,7 @@ def test_range_command_with_a_gains_file_and_a_fine_map(scenario, tmp_path, caps
     gains.write_text(gains_toml_text(tables_from_row(table2_grid(scenario).row(14))))
     out = tmp_path / "range"
     rc = cli.main(["range", "--out", str(out), "--gains", str(gains), "--fine", "2", "2",
-                   "--directions", "2", "--duration", str(DURATION),
+                   "--directions", "2", "--duration", str(DURATION), "--allow-short",
                    "--max-batch", str(MAX_BATCH), "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out

@@ -210,7 +210,8 @@ def test_cli_tune_writes_every_file(tmp_path, monkeypatch, tuner):
     monkeypatch.setattr(tune_module, "Tuner", same_tuner)
     monkeypatch.chdir(tmp_path)  # no runs/grid/best.toml here: start from the defaults
     out = tmp_path / "tune"
-    rc = cli_main(["tune", "--out", str(out), "--duration", str(DURATION), "--chunk-steps",
+    rc = cli_main(["tune", "--out", str(out), "--duration", str(DURATION), "--allow-short",
+                   "--chunk-steps",
                    "50", "--tune-base-pd", "--starts", "2", "--iterations",
                    str(OPTIONS.iterations), "--lr", str(OPTIONS.learning_rate)])
     assert rc == 0 and built == [OPTIONS]

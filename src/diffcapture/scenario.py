@@ -377,8 +377,8 @@ def check_gain(name: str, value: Any, where: str = "", n_arms: int | None = None
     its allowed range.
     """
     key = name.rsplit(".", 1)[-1]
-    allowed = (f"a number in [{MIN_POSITIVE:g}, {MAX_MAGNITUDE:g}]" if key in POSITIVE_GAINS
-               else f"a number in [0, {MAX_MAGNITUDE:g}]")
+    allowed = (f"a finite number > 0 (in [{MIN_POSITIVE:g}, {MAX_MAGNITUDE:g}])"
+               if key in POSITIVE_GAINS else f"a finite number >= 0 (at most {MAX_MAGNITUDE:g})")
     if n_arms is not None:
         allowed += f" (or a list of {n_arms}, one per arm)"
     prefix = f"{where}: " if where else ""
@@ -405,18 +405,18 @@ def require(ok: bool, name: str, allowed: str, value: Any) -> None:
 
 def _finite(name: str, value: Any) -> None:
     require(is_number(value) and math.isfinite(value) and abs(value) <= MAX_MAGNITUDE,
-            name, f"a number in [-{MAX_MAGNITUDE:g}, {MAX_MAGNITUDE:g}]", value)
+            name, f"a finite number (|x| <= {MAX_MAGNITUDE:g})", value)
 
 
 def _positive(name: str, value: Any) -> None:
     require(is_number(value) and math.isfinite(value)
             and MIN_POSITIVE <= value <= MAX_MAGNITUDE,
-            name, f"a number in [{MIN_POSITIVE:g}, {MAX_MAGNITUDE:g}]", value)
+            name, f"a finite number > 0 (in [{MIN_POSITIVE:g}, {MAX_MAGNITUDE:g}])", value)
 
 
 def _non_negative(name: str, value: Any) -> None:
     require(is_number(value) and math.isfinite(value) and 0 <= value <= MAX_MAGNITUDE,
-            name, f"a number in [0, {MAX_MAGNITUDE:g}]", value)
+            name, f"a finite number >= 0 (at most {MAX_MAGNITUDE:g})", value)
 
 
 def _integer(name: str, value: Any, lo: int, hi: int) -> None:
@@ -472,10 +472,10 @@ def validate(s: Scenario) -> None:
             _finite(f"arms.mount_points[{k}]", v)
     require(isinstance(arms.joint_angles_deg, tuple)
             and len(arms.joint_angles_deg) == arms.n_arms, "arms.joint_angles_deg",
-            f"one list of angles per arm ({arms.n_arms})", arms.joint_angles_deg)
+            f"one list per arm ({arms.n_arms})", arms.joint_angles_deg)
     for k, angles in enumerate(arms.joint_angles_deg):
         _numbers(f"arms.joint_angles_deg[{k}]", angles, arms.n_links,
-                 f"a list of {arms.n_links} numbers (deg, one per link)")
+                 f"{arms.n_links} angles (one per link, deg)")
         for v in angles:
             _finite(f"arms.joint_angles_deg[{k}]", v)
     for name in ("height", "mass", "inertia"):

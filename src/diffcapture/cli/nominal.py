@@ -77,8 +77,6 @@ def run(args) -> int:
 
     t_start = time.perf_counter()
     s = scenario_from_args(args)
-    duration = run_duration(args, s)
-    s = s.replace(simulation=replace(s.simulation, duration=duration))
     if args.contact is not None:
         s = s.replace(contact=replace(s.contact, law=args.contact))
     gains_path = args.gains
@@ -88,6 +86,8 @@ def run(args) -> int:
     tables = (read_gain_tables(gains_path, s) if gains_path else default_gain_tables(s))
     for text in args.gain_overrides:
         tables = merge_gain_tables(tables, parse_gain_override(text), s, f"--gain {text}")
+    duration = run_duration(args, s)
+    s = s.replace(simulation=replace(s.simulation, duration=duration))
     samples = s.n_steps // s.simulation.log_every
     if samples < MIN_LOGGED_SAMPLES:
         raise ScenarioError(
