@@ -178,10 +178,14 @@ def test_summary_records_verdicts_costs_scenario_and_run(run, scenario):
     _, summary, stdout = run
     assert set(summary["requirements"]) == set(REQUIREMENTS)
     for name, req in summary["requirements"].items():
-        assert isinstance(req["met"], bool) and math.isfinite(req["margin"])
+        assert name in stdout and math.isfinite(req["margin"])
+        if name == "hold":  # DURATION is shorter than the hold time (--allow-short)
+            assert req["met"] is None and "not judged" in stdout
+            continue
+        assert isinstance(req["met"], bool)
         assert req["met"] == (req["margin"] >= 0)
-        assert name in stdout
-    assert summary["passed"] == all(r["met"] for r in summary["requirements"].values())
+    assert summary["passed"] == all(r["met"] for r in summary["requirements"].values()
+                                    if r["met"] is not None)
     assert set(summary["cost"]["terms"]) == set(COST_TERMS)
     weights = np.asarray(scenario.cost.relevance) / np.asarray(scenario.cost.reference_scales)
     terms = np.array([summary["cost"]["terms"][t] for t in COST_TERMS])
@@ -207,6 +211,8 @@ def test_trajectory_holds_every_signal_sampled_to_the_end(run, scenario, bundle)
                                * np.arange(1, n + 1), rtol=0, atol=1e-9)
     assert z["qpos"].shape == (n, bundle.mj_model.nq)
     assert z["ctrl"].shape == (n, bundle.mj_model.nu)
+    # One float64 subtraction of instants below 1 s: at most 1.1e-16 s of rounding, and
+    # the logged instants are themselves step * dt (one rounding each); 1e-12 bounds both.
     np.testing.assert_allclose(z["signal_time"], z["time"] - scenario.simulation.dt, atol=1e-12)
     # Signals are taken one step before the logged Q: the base displacement from qpos
     # agrees to within one step of base motion (< 5 cm/s * 2 ms).
@@ -223,7 +229,10 @@ def test_verdicts_recomputed_from_trajectory_agree_with_summary(run, scenario):
     r = s.requirements
     interval = LOG_EVERY * s.simulation.dt
     for name in REQUIREMENTS:
-        assert bool(ev.met[name][0]) == summary["requirements"][name]["met"], name
+        met = summary["requirements"][name]["met"]
+        if met is None:  # not judged: DURATION is shorter than the hold time
+            continue
+        assert bool(ev.met[name][0]) == met, name
     margin = {k: float(ev.margins[k][0]) for k in REQUIREMENTS}
     ref = {k: summary["requirements"][k]["margin"] for k in REQUIREMENTS}
     # Final values: the last sample is the last step, so the same numbers.
@@ -237,6 +246,8 @@ def test_verdicts_recomputed_from_trajectory_agree_with_summary(run, scenario):
     base_step = max(np.abs(np.diff(z["base_displacement"])).max() / r.max_base_displacement,
                     np.abs(np.diff(z["base_attitude"])).max()
                     / math.radians(r.max_base_attitude_deg))
+    # 1e-12: both margins are (threshold - peak) / threshold of float64 numbers below
+    # 1 in size, a few roundings of 1.1e-16 each; 1e-12 bounds that with a wide margin.
     assert -1e-12 <= margin["base_motion"] - ref["base_motion"] <= base_step + 1e-12
     # Instants known to one log interval.
     assert 0 <= margin["hold"] - ref["hold"] <= interval / r.hold_time + 1e-9

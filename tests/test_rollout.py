@@ -115,10 +115,12 @@ def test_vmap_equals_loop(runs, simulate_short):
         acc, state = jax.device_get(simulate_short(gains, _element(runs["ics"], i)))
         single = {k: np.asarray(getattr(acc, k)) for k in ACC_FIELDS}
         _assert_acc_close({k: v[i] for k, v in first.accumulators.items()}, single)
+        # Separate programs: an error of ROUNDING_RTOL relative to the state's scale,
+        # which for a component near 0 is an absolute error of that size.
         np.testing.assert_allclose(first.final_qpos[i], state.qpos, rtol=ROUNDING_RTOL,
-                                   atol=1e-12)
+                                   atol=ROUNDING_RTOL * np.abs(state.qpos).max())
         np.testing.assert_allclose(first.final_qvel[i], state.qvel, rtol=ROUNDING_RTOL,
-                                   atol=1e-12)
+                                   atol=ROUNDING_RTOL * np.abs(state.qvel).max())
     # The three environments really differ, and all touched the target.
     assert np.ptp(first.final_qvel[:, -3]) > 1e-3
     assert np.all(first.accumulators["first_contact"] > 0)
@@ -152,6 +154,8 @@ def test_logs_present_and_decimated(runs, scenario, bundle):
     assert log["signals"].shape == (3, n, 12)
     assert log["qpos"].shape == (3, n, bundle.mj_model.nq)
     assert log["ctrl"].shape == (3, n, bundle.mj_model.nu)
+    # The logged time is step * dt, or at worst a running sum of `steps` (< 1000) dt's:
+    # at most 1000 roundings of 1.1e-16 relative (1.1e-13); 1e-12 bounds it.
     np.testing.assert_allclose(log["time"][0], every * scenario.simulation.dt
                                * np.arange(1, n + 1), rtol=1e-12)
     res = runs["with_log"]
@@ -167,4 +171,5 @@ def test_chunking_and_logging_do_not_change_results(runs):
     assert runs["logged"].n_chunks >= 2 and runs["plain"].n_chunks == 1
     _assert_acc_close(runs["with_log"].accumulators, runs["first"].accumulators)
     np.testing.assert_allclose(runs["with_log"].final_qvel, runs["first"].final_qvel,
-                               rtol=ROUNDING_RTOL, atol=1e-12)
+                               rtol=ROUNDING_RTOL,
+                               atol=ROUNDING_RTOL * np.abs(runs["first"].final_qvel).max())

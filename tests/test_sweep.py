@@ -52,6 +52,9 @@ def test_table2_has_the_papers_35_sets():
     k = np.concatenate([[m * r for r in K_RATIOS] for m, _ in GROUPS])
     # k_T of the m_T = 200 group is 10, 50, 100, ...: the paper's own values, which its
     # m:c:k column labels 0.05, 0.25, ...
+    # The CSV's decimal values against products of the same decimals: each side is at
+    # most two float64 roundings (1.1e-16 relative each) from the exact value, so 1e-12
+    # (relative, or absolute on values of at most 200) bounds them.
     np.testing.assert_allclose(g.columns["m_T"], m, rtol=0, atol=1e-12)
     np.testing.assert_allclose(g.columns["c_T"], c, rtol=0, atol=1e-12)
     np.testing.assert_allclose(g.columns["k_T"], k, rtol=1e-12)
@@ -83,6 +86,7 @@ def test_toml_grid_is_the_cartesian_product_in_tables_order(scenario):
                  "k_ratio": {"logspace": [0.05, 1.25, 3]}},
         "base_pd": {"kp_T": [0.5, 1.0]}}, scenario)
     assert len(g) == 2 * 2 * 3 * 2
+    # linspace / geomspace and a division: a few float64 roundings (see above)
     np.testing.assert_allclose(g.columns["k_T"][:6:2] / 2.5, [0.05, 0.25, 1.25], rtol=1e-12)
     assert g.row(0)["kp_T"] == 0.5 and g.row(1)["kp_T"] == 1.0  # the last key is fastest
     assert g.row(0)["kd_R"] == scenario.base_pd.kd_R

@@ -107,6 +107,9 @@ def test_gradient_matches_central_differences_for_every_gain(tuner, at_start, fd
 def test_loss_is_J_plus_penalty_and_J_is_exact(tuner, at_start):
     m = at_start
     assert np.isfinite(m["J"][0]) and m["J"][0] > 0
+    # loss is J + penalty in one float64 addition on the device, recomputed here by
+    # another: two roundings of 1.1e-16 relative; 1e-12 bounds them (also if XLA sums the
+    # terms of J and the penalty in one reassociated sum of ~20 terms: 20 eps = 4e-15).
     np.testing.assert_allclose(m["loss"], m["J"] + m["penalty"], rtol=1e-12)
     # On 0.25 s the target is still far above 0.5 cm/s: requirement 4 must be penalised.
     assert m["margins"][0][3] < 0 and m["penalty"][0] > 0
@@ -117,7 +120,8 @@ def test_checkpointed_and_plain_gradients_agree(bundle, tuner, start, nominal_ic
     m = plain.evaluate(stack_gains([start, start]), nominal_ic)
     np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=SEPARATE_PROGRAMS_RTOL)
     np.testing.assert_allclose(plain.space.flatten(m["grads"]),
-                               tuner.space.flatten(at_start["grads"]), rtol=1e-9, atol=0)
+                               tuner.space.flatten(at_start["grads"]),
+                               rtol=SEPARATE_PROGRAMS_RTOL, atol=0)
 
 
 def test_forward_mode_gradient_equals_reverse_mode(bundle, tuner, start, nominal_ic, at_start):
@@ -125,7 +129,8 @@ def test_forward_mode_gradient_equals_reverse_mode(bundle, tuner, start, nominal
     m = forward.evaluate(stack_gains([start, start]), nominal_ic)
     np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=SEPARATE_PROGRAMS_RTOL)
     np.testing.assert_allclose(forward.space.flatten(m["grads"]),
-                               tuner.space.flatten(at_start["grads"]), rtol=1e-9, atol=0)
+                               tuner.space.flatten(at_start["grads"]),
+                               rtol=SEPARATE_PROGRAMS_RTOL, atol=0)
 
 
 @pytest.fixture(scope="module")
@@ -327,8 +332,11 @@ def test_robust_objective_is_the_mean_over_initial_states(bundle, tuner, start):
                for i in range(2)]
     np.testing.assert_allclose(robust["loss"][0], np.mean([m["loss"][0] for m in singles]),
                                rtol=SEPARATE_PROGRAMS_RTOL)
-    np.testing.assert_allclose(tuner.space.flatten(robust["grads"])[0],
-                               np.mean([tuner.space.flatten(m["grads"])[0] for m in singles], 0),
-                               rtol=1e-9, atol=1e-12)
+    mean_grad = np.mean([tuner.space.flatten(m["grads"])[0] for m in singles], 0)
+    # Components near 0 (k_R's is 6e-8 of the largest) carry the error of the largest one:
+    # SEPARATE_PROGRAMS_RTOL relative to the gradient's scale, as an absolute floor.
+    np.testing.assert_allclose(tuner.space.flatten(robust["grads"])[0], mean_grad,
+                               rtol=SEPARATE_PROGRAMS_RTOL,
+                               atol=SEPARATE_PROGRAMS_RTOL * np.abs(mean_grad).max())
     np.testing.assert_allclose(robust["margins"][0],
                                np.minimum(singles[0]["margins"][0], singles[1]["margins"][0]))
