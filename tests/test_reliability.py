@@ -109,7 +109,9 @@ TUPLE_CASES = [
     ("simulation.dt", "1e-300"), ("simulation.dt", "0.5"), ("simulation.duration", "0"),
     ("simulation.duration", "1e12"), ("base.mass", "1e-300"), ("target.inertia", "1e-20"),
     ("plate.inertia", "1e-9"), ("impedance.m_T", "0.0"), ("impedance.c_T", "-5.0"),
-    ("contact.exponent", "7.0"),
+    ("contact.exponent", "7.0"), ("base.mass", "1" + "0" * 400),
+    ("simulation.chunk_steps", "1" + "0" * 400), ("arms.mount_points", "[[1" + "0" * 400 + ", 0]]"),
+    ("cost.relevance", "[" + ", ".join(["1.0"] * 100000) + "]"),
 ]
 OVERRIDE_CASES = SCALAR_CASES + TUPLE_CASES
 
@@ -288,6 +290,11 @@ def test_fuzz_has_at_least_200_generated_cases():
     (["tune", "--spread", "nan"], "--spread"),
     (["tune", "--duration", "inf"], "--duration"),
     (["tune", "--chunk-steps", "0"], "--chunk-steps"),
+    (["tune", "--seed", "-1"], "--seed"),
+    (["tune", "--robust", "--robust-speeds", "5,nan"], "--robust-speeds"),
+    (["tune", "--grid-best", "/nonexistent/best.toml"], "/nonexistent/best.toml"),
+    (["grid", "--max-steps", "0", "--duration", "20"], "--max-steps"),
+    (["grid", "--max-batch", "9" * 30], "--max-batch"),
 ])
 def test_command_line_numbers_are_refused_before_any_work(argv, name, tmp_path, capsys):
     out = tmp_path / "o"

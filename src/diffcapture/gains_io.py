@@ -128,7 +128,7 @@ def parse_gain_override(text: str) -> dict[str, dict[str, Any]]:
         raise bad
     try:
         parsed = tomllib.loads(f"v = {raw}")
-    except tomllib.TOMLDecodeError:
+    except ValueError:  # TOMLDecodeError, or a number Python cannot hold
         raise bad from None
     if set(parsed) != {"v"}:
         raise bad

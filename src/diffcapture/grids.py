@@ -280,7 +280,7 @@ def load_grid(path: str | Path, scenario: Scenario) -> GainGrid:
     if path.suffix.lower() == ".toml":
         try:
             data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as err:
+        except ValueError as err:  # TOMLDecodeError, or a number Python cannot hold
             raise GridError(f"{path}: not valid TOML: {err}") from None
         return grid_from_toml_data(data, scenario, source=str(path))
     raise GridError(f"{path}: a grid is a .csv or .toml file")

@@ -366,6 +366,19 @@ def is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def is_finite(v: Any) -> bool:
+    """A number that is finite as a float (an integer too large for one is not)."""
+    try:
+        return is_number(v) and math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def short_repr(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 5] + " ...)"
+
+
 def check_gain(name: str, value: Any, where: str = "", n_arms: int | None = None):
     """The one validator of gain values (scenario sections, gains files, grids, --gain).
 
@@ -382,13 +395,13 @@ def check_gain(name: str, value: Any, where: str = "", n_arms: int | None = None
     if n_arms is not None:
         allowed += f" (or a list of {n_arms}, one per arm)"
     prefix = f"{where}: " if where else ""
-    message = f"{prefix}{name} = {value!r} is out of range: allowed {allowed}"
+    message = f"{prefix}{name} = {short_repr(value)} is out of range: allowed {allowed}"
     is_list = isinstance(value, (list, tuple))
     if is_list and (n_arms is None or len(value) != n_arms):
         raise InvalidGainError(message)
     checked = []
     for v in (value if is_list else [value]):
-        if not is_number(v) or not math.isfinite(v) or abs(v) > MAX_MAGNITUDE:
+        if not is_finite(v) or abs(v) > MAX_MAGNITUDE:
             raise InvalidGainError(message)
         if v < 0:
             raise NegativeGainError(message)
@@ -400,22 +413,22 @@ def check_gain(name: str, value: Any, where: str = "", n_arms: int | None = None
 
 def require(ok: bool, name: str, allowed: str, value: Any) -> None:
     if not ok:
-        raise ScenarioError(f"{name} = {value!r} is out of range: allowed {allowed}")
+        raise ScenarioError(f"{name} = {short_repr(value)} is out of range: allowed {allowed}")
 
 
 def _finite(name: str, value: Any) -> None:
-    require(is_number(value) and math.isfinite(value) and abs(value) <= MAX_MAGNITUDE,
+    require(is_finite(value) and abs(value) <= MAX_MAGNITUDE,
             name, f"a finite number (|x| <= {MAX_MAGNITUDE:g})", value)
 
 
 def _positive(name: str, value: Any) -> None:
-    require(is_number(value) and math.isfinite(value)
+    require(is_finite(value)
             and MIN_POSITIVE <= value <= MAX_MAGNITUDE,
             name, f"a finite number > 0 (in [{MIN_POSITIVE:g}, {MAX_MAGNITUDE:g}])", value)
 
 
 def _non_negative(name: str, value: Any) -> None:
-    require(is_number(value) and math.isfinite(value) and 0 <= value <= MAX_MAGNITUDE,
+    require(is_finite(value) and 0 <= value <= MAX_MAGNITUDE,
             name, f"a finite number >= 0 (at most {MAX_MAGNITUDE:g})", value)
 
 
@@ -512,11 +525,11 @@ def validate(s: Scenario) -> None:
     solref_form = "[timeconst, dampratio], both numbers > 0 (s, -)"
     _numbers("contact.solref", c.solref, 2, solref_form)
     for v in c.solref:
-        require(math.isfinite(v) and MIN_POSITIVE <= v <= MAX_MAGNITUDE, "contact.solref",
+        require(is_finite(v) and MIN_POSITIVE <= v <= MAX_MAGNITUDE, "contact.solref",
                 solref_form, c.solref)
     solimp_form = "[dmin, dmax, width] with 0 < dmin, dmax < 1 and width > 0 (m)"
     _numbers("contact.solimp", c.solimp, 3, solimp_form)
-    require(all(math.isfinite(v) for v in c.solimp) and 0 < c.solimp[0] < 1
+    require(all(is_finite(v) for v in c.solimp) and 0 < c.solimp[0] < 1
             and 0 < c.solimp[1] < 1 and MIN_POSITIVE <= c.solimp[2] <= MAX_MAGNITUDE,
             "contact.solimp", solimp_form, c.solimp)
     _integer("contact.solver_iterations", c.solver_iterations, 1, MAX_SOLVER_ITERATIONS)
@@ -531,7 +544,7 @@ def validate(s: Scenario) -> None:
     require(isinstance(ctl.base_thrusters, bool), "controller.base_thrusters",
              "true or false", ctl.base_thrusters)
     sim = s.simulation
-    require(is_number(sim.dt) and math.isfinite(sim.dt) and MIN_DT <= sim.dt <= MAX_DT,
+    require(is_finite(sim.dt) and MIN_DT <= sim.dt <= MAX_DT,
             "simulation.dt", f"a number in [{MIN_DT:g}, {MAX_DT:g}] s (the plate spring's "
             "period is 21 ms)", sim.dt)
     check_duration("simulation.duration", sim.duration, sim.dt)
@@ -550,6 +563,6 @@ def validate(s: Scenario) -> None:
 
 def check_duration(name: str, value: Any, dt: float) -> float:
     """A simulated duration: finite, at least one time step `dt`, at most MAX_DURATION."""
-    require(is_number(value) and math.isfinite(value) and dt <= value <= MAX_DURATION,
+    require(is_finite(value) and dt <= value <= MAX_DURATION,
             name, f"a number of seconds in [{dt:g} (one time step), {MAX_DURATION:g}]", value)
     return float(value)

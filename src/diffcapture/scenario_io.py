@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from diffcapture.errors import ScenarioError
-from diffcapture.scenario import Link, Scenario
+from diffcapture.scenario import Link, Scenario, short_repr, is_finite
 
 
 def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
@@ -35,8 +35,9 @@ def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
         elif typing.get_origin(hint) is tuple or "tuple" in str(hint):
             value = _as_tuple(value, name)
         elif hint in (float, "float") or str(hint) in ("float", "float | None"):
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ScenarioError(f"{name} = {value!r} is out of range: allowed a number")
+            if not is_finite(value):
+                raise ScenarioError(f"{name} = {short_repr(value)} is out of range: allowed a "
+                                    "finite number")
             value = float(value)
         kwargs[key] = value
     required = [f.name for f in dataclasses.fields(cls)
@@ -50,9 +51,9 @@ def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
 
 def _as_tuple(value: Any, name: str) -> tuple:
     if not isinstance(value, list):
-        raise ScenarioError(f"{name} = {value!r} is out of range: allowed an array")
+        raise ScenarioError(f"{name} = {short_repr(value)} is out of range: allowed an array")
     return tuple(_as_tuple(v, name) if isinstance(v, list) else
-                 (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
+                 (float(v) if isinstance(v, int) and is_finite(v) else v)
                  for v in value)
 
 
@@ -91,11 +92,11 @@ def read_toml_file(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
         return tomllib.loads(path.read_text("utf-8"))
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
     except UnicodeDecodeError as err:
         raise ScenarioError(f"{path}: not a UTF-8 text file (byte {err.start}): a TOML "
                             "file is UTF-8 text") from None
+    except ValueError as err:  # TOMLDecodeError, or a value Python cannot hold
+        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
     except OSError as err:
         raise ScenarioError(f"{path}: cannot read: {err.strerror or err}") from None
 
@@ -115,7 +116,7 @@ def parse_override(text: str) -> dict[str, Any]:
     try:
         parsed = tomllib.loads(f"v = {raw}")
         value = parsed["v"]
-    except tomllib.TOMLDecodeError:
+    except ValueError:  # not TOML (or a number Python cannot hold)
         value = raw  # a bare word: the fields that take names (contact.law) accept it
     else:
         if set(parsed) != {"v"}:

@@ -67,14 +67,13 @@ def check_number(name: str, value, *, lo: float | None = None, hi: float | None 
                  integer: bool = False, lo_open: bool = False):
     """A command-line number: finite, an integer if asked, inside [lo, hi] (lo excluded
     with lo_open); refused by name with the allowed range."""
-    import math
-
     kind = "an integer" if integer else "a number"
     lo_text = "-inf" if lo is None else f"{lo:g}"
     hi_text = "inf" if hi is None else f"{hi:g}"
     allowed = f"{kind} in {'(' if lo_open else '['}{lo_text}, {hi_text}]"
-    ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
-          and math.isfinite(value) and (not integer or float(value).is_integer())
+    from diffcapture.scenario import is_finite
+
+    ok = (is_finite(value) and (not integer or float(value).is_integer())
           and (lo is None or (value > lo if lo_open else value >= lo))
           and (hi is None or value <= hi))
     if not ok:

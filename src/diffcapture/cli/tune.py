@@ -105,6 +105,11 @@ def run(args) -> int:
         check_number("--robust-samples", args.robust_samples, lo=1, hi=1_000_000,
                      integer=True)
     check_number("--spread", args.spread, lo=0, hi=10)
+    check_number("--seed", args.seed, lo=0, integer=True)
+    if args.robust:
+        for name in ("--robust-speeds", "--robust-rates", "--robust-directions"):
+            for v in floats(getattr(args, name[2:].replace("-", "_"))):
+                check_number(name, v, lo=-1e6, hi=1e6)
     if args.chunk_steps is not None:
         check_number("--chunk-steps", args.chunk_steps, lo=1, hi=10**6, integer=True)
     run_duration(args, scenario)
@@ -119,6 +124,8 @@ def run(args) -> int:
     texts = args.start or ([str(grid_best_path)] if grid_best_path.exists() else ["default"])
     grid_best = args.grid_best or (str(grid_best_path) if grid_best_path.exists() else None)
     given = [parse_start(t, scenario) for t in texts]
+    if grid_best:  # refused now, not after the tuning
+        load_gains(grid_best, scenario)
     n = args.starts if args.starts is not None else len(given)
     require(n >= len(given), "--starts", f">= the number of --start values ({len(given)})", n)
     extra = perturbed_starts(given[0], n - len(given) + 1, space, spread=args.spread,
