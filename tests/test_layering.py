@@ -17,11 +17,11 @@ PACKAGE = ROOT / "src" / "diffcapture"
 
 # Bottom to top. A module may import any module above it in this list, never one below.
 LAYERS = (
-    "errors", "pytree", "scenario", "scenario_io", "tune_options",
+    "errors", "outputs", "pytree", "scenario", "scenario_io", "tune_options",
     "mjx_compat", "mjcf", "jacobians", "physics", "actuation", "contact", "control",
     "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
-    "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal",
+    "gains_io", "grids", "chunk_store", "batch", "sweep", "objective", "tune", "nominal",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.actuators", "plots.scene",
     "plots.capture",

@@ -142,7 +142,7 @@ def run(tmp_path_factory):
 
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
-        rc = cli.main(["nominal", "--out", str(out), "--duration", str(DURATION),
+        rc = cli.main(["nominal", "--out", str(out), "--duration", str(DURATION), "--allow-short",
                        "--set", f"simulation.log_every={LOG_EVERY}"])
     assert rc == 0
     summary = json.loads((out / nominal_files.SUMMARY_FILE).read_text())
@@ -178,10 +178,14 @@ def test_summary_records_verdicts_costs_scenario_and_run(run, scenario):
     _, summary, stdout = run
     assert set(summary["requirements"]) == set(REQUIREMENTS)
     for name, req in summary["requirements"].items():
-        assert isinstance(req["met"], bool) and math.isfinite(req["margin"])
+        assert name in stdout and math.isfinite(req["margin"])
+        if name == "hold":  # DURATION is shorter than the hold time (--allow-short)
+            assert req["met"] is None and "not judged" in stdout
+            continue
+        assert isinstance(req["met"], bool)
         assert req["met"] == (req["margin"] >= 0)
-        assert name in stdout
-    assert summary["passed"] == all(r["met"] for r in summary["requirements"].values())
+    assert summary["passed"] == all(r["met"] for r in summary["requirements"].values()
+                                    if r["met"] is not None)
     assert set(summary["cost"]["terms"]) == set(COST_TERMS)
     weights = np.asarray(scenario.cost.relevance) / np.asarray(scenario.cost.reference_scales)
     terms = np.array([summary["cost"]["terms"][t] for t in COST_TERMS])
@@ -208,6 +212,8 @@ def test_trajectory_holds_every_signal_sampled_to_the_end(run, scenario, bundle)
     assert z["qpos"].shape == (n, bundle.mj_model.nq)
     assert z["ctrl"].shape == (n, bundle.mj_model.nu)
     assert z["signal_time"][0] == 0.0
+    # One float64 subtraction of instants below 1 s: at most 1.1e-16 s of rounding, and
+    # the logged instants are themselves step * dt (one rounding each); 1e-12 bounds both.
     np.testing.assert_allclose(z["signal_time"][1:], z["time"][1:] - scenario.simulation.dt,
                                atol=1e-12)
     # Signals are taken one step before the logged Q: the base displacement from qpos
@@ -278,7 +284,10 @@ def test_verdicts_recomputed_from_trajectory_agree_with_summary(run, scenario):
     r = s.requirements
     interval = LOG_EVERY * s.simulation.dt
     for name in REQUIREMENTS:
-        assert bool(ev.met[name][0]) == summary["requirements"][name]["met"], name
+        met = summary["requirements"][name]["met"]
+        if met is None:  # not judged: DURATION is shorter than the hold time
+            continue
+        assert bool(ev.met[name][0]) == met, name
     margin = {k: float(ev.margins[k][0]) for k in REQUIREMENTS}
     ref = {k: summary["requirements"][k]["margin"] for k in REQUIREMENTS}
     # Final values: the last sample is the last step, so the same numbers.
@@ -292,6 +301,8 @@ def test_verdicts_recomputed_from_trajectory_agree_with_summary(run, scenario):
     base_step = max(np.abs(np.diff(z["base_displacement"])).max() / r.max_base_displacement,
                     np.abs(np.diff(z["base_attitude"])).max()
                     / math.radians(r.max_base_attitude_deg))
+    # 1e-12: both margins are (threshold - peak) / threshold of float64 numbers below
+    # 1 in size, a few roundings of 1.1e-16 each; 1e-12 bounds that with a wide margin.
     assert -1e-12 <= margin["base_motion"] - ref["base_motion"] <= base_step + 1e-12
     # Instants known to one log interval.
     assert 0 <= margin["hold"] - ref["hold"] <= interval / r.hold_time + 1e-9

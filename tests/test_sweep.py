@@ -53,6 +53,9 @@ def test_table2_has_the_papers_35_sets():
     k = np.concatenate([[m * r for r in K_RATIOS] for m, _ in GROUPS])
     # k_T of the m_T = 200 group is 10, 50, 100, ...: the paper's own values, which its
     # m:c:k column labels 0.05, 0.25, ...
+    # The CSV's decimal values against products of the same decimals: each side is at
+    # most two float64 roundings (1.1e-16 relative each) from the exact value, so 1e-12
+    # (relative, or absolute on values of at most 200) bounds them.
     np.testing.assert_allclose(g.columns["m_T"], m, rtol=0, atol=1e-12)
     np.testing.assert_allclose(g.columns["c_T"], c, rtol=0, atol=1e-12)
     np.testing.assert_allclose(g.columns["k_T"], k, rtol=1e-12)
@@ -84,6 +87,7 @@ def test_toml_grid_is_the_cartesian_product_in_tables_order(scenario):
                  "k_ratio": {"logspace": [0.05, 1.25, 3]}},
         "base_pd": {"kp_T": [0.5, 1.0]}}, scenario)
     assert len(g) == 2 * 2 * 3 * 2
+    # linspace / geomspace and a division: a few float64 roundings (see above)
     np.testing.assert_allclose(g.columns["k_T"][:6:2] / 2.5, [0.05, 0.25, 1.25], rtol=1e-12)
     assert g.row(0)["kp_T"] == 0.5 and g.row(1)["kp_T"] == 1.0  # the last key is fastest
     assert g.row(0)["kd_R"] == scenario.base_pd.kd_R
@@ -249,7 +253,13 @@ def test_diverged_element_is_marked_and_changes_nothing_else(scenario, uninterru
     run = run_batch(scenario, gains, ics, duration=DURATION, max_batch=MAX_BATCH)
     assert run.result.diverged.tolist() == [False, True]
     ev = evaluate(run.result, scenario)
-    assert not ev.passed[1] and ev.J[1] == np.inf
+    # A diverged element's metrics describe a frozen state: NaN, and when it diverged.
+    assert not ev.passed[1] and np.isnan(ev.J[1]) and np.isnan(ev.terms[1]).all()
+    assert all(np.isnan(ev.margins[k][1]) for k in ev.margins)
+    assert 0.0 < ev.diverged_at[1] <= DURATION and np.isnan(ev.diverged_at[0])
+    row = ev.rows()[1]
+    assert row["diverged"] and row["diverged_at"] == ev.diverged_at[1]
+    assert np.isnan(row["J"]) and np.isnan(ev.rows()[0]["diverged_at"])
     for k, v in run.result.accumulators.items():
         np.testing.assert_array_equal(v[0], res.run.result.accumulators[k][0], err_msg=k)
 
@@ -282,7 +292,7 @@ def test_range_command_with_a_gains_file_and_a_fine_map(scenario, tmp_path, caps
     gains.write_text(gains_toml_text(tables_from_row(table2_grid(scenario).row(14))))
     out = tmp_path / "range"
     rc = cli.main(["range", "--out", str(out), "--gains", str(gains), "--fine", "2", "2",
-                   "--directions", "2", "--duration", str(DURATION),
+                   "--directions", "2", "--duration", str(DURATION), "--allow-short",
                    "--max-batch", str(MAX_BATCH), "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from diffcapture.errors import ScenarioError
-from diffcapture.scenario import Link, Scenario
+from diffcapture.scenario import Link, Scenario, short_repr, is_finite
 
 
 def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
@@ -38,8 +38,17 @@ def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ScenarioError(f"{name} = {value!r} has the wrong type: expected a "
                                     f"number (float), got {_type_name(value)}")
+            if not is_finite(value):
+                raise ScenarioError(f"{name} = {short_repr(value)} is out of range: allowed a "
+                                    "finite number")
             value = float(value)
         kwargs[key] = value
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    missing = [k for k in required if k not in kwargs]
+    if missing:
+        raise ScenarioError(f"{where}: missing key {missing[0]}: a table here needs "
+                            f"{', '.join(required)}")
     return cls(**kwargs)
 
 
@@ -52,10 +61,10 @@ def _type_name(value: Any) -> str:
 
 def _as_tuple(value: Any, name: str) -> tuple:
     if not isinstance(value, list):
-        raise ScenarioError(f"{name} = {value!r} has the wrong type: expected an array, "
+        raise ScenarioError(f"{name} = {short_repr(value)} has the wrong type: expected an array, "
                             f"got {_type_name(value)}")
     return tuple(_as_tuple(v, name) if isinstance(v, list) else
-                 (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
+                 (float(v) if isinstance(v, int) and is_finite(v) else v)
                  for v in value)
 
 
@@ -94,22 +103,35 @@ def read_toml_file(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     try:
         return tomllib.loads(path.read_text("utf-8"))
-    except tomllib.TOMLDecodeError as err:
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{path}: not a UTF-8 text file (byte {err.start}): a TOML "
+                            "file is UTF-8 text") from None
+    except ValueError as err:  # TOMLDecodeError, or a value Python cannot hold
         raise ScenarioError(f"{path}: not valid TOML: {err}") from None
     except OSError as err:
-        raise ScenarioError(f"{path}: cannot read: {err.strerror}") from None
+        raise ScenarioError(f"{path}: cannot read: {err.strerror or err}") from None
 
 
 def parse_override(text: str) -> dict[str, Any]:
     """`section.key=value` (value in TOML syntax) as a nested dict for scenario_from_dict."""
+    form = "expected section.key=value on one line, the value in TOML syntax"
     if "=" not in text or "." not in text.split("=", 1)[0]:
-        raise ScenarioError(f"override {text!r}: expected section.key=value")
+        raise ScenarioError(f"--set {text!r}: {form}")
+    if any(ch in text for ch in "\n\r\x00"):
+        raise ScenarioError(f"--set {text!r}: a value spans several lines: {form}")
     dotted, raw = text.split("=", 1)
-    section, key = dotted.strip().split(".", 1)
+    section, key = (part.strip() for part in dotted.strip().split(".", 1))
+    raw = raw.strip()
+    if not section or not key or not raw:
+        raise ScenarioError(f"--set {text!r}: {form}")
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
+        parsed = tomllib.loads(f"v = {raw}")
+        value = parsed["v"]
+    except ValueError:  # not TOML (or a number Python cannot hold)
+        value = raw  # a bare word: the fields that take names (contact.law) accept it
+    else:
+        if set(parsed) != {"v"}:
+            raise ScenarioError(f"--set {text!r}: {form}")
     return {section: {key: value}}
 
 
@@ -166,6 +188,8 @@ FIELD_DOCS: dict[str, tuple[str, str, str]] = {
                     "derived: sqrt(6 I / m) of a uniform square [Target]"),
     "target.initial_gap": ("m", "plate-to-target gap at t = 0",
                            "choice: 'very close' of Section 4 [Target]"),
+    "target.com_offset": ("m", "centre of mass from the geometric centre, target frame",
+                          "choice: none given, both centres on the x axis [Target]"),
     "target_motion.vx_cm_s": ("cm/s", "target initial velocity along x (negative: towards "
                               "the base)", "paper, Section 4 (nominal case)"),
     "target_motion.vy_cm_s": ("cm/s", "target initial velocity along y",
@@ -213,8 +237,22 @@ FIELD_DOCS: dict[str, tuple[str, str, str]] = {
                                 "choice: regular solution unchanged to 1e-10 [Controller]"),
     "controller.period_steps": ("steps", "physics steps per controller update",
                                 "choice: every step [Controller]"),
+    "controller.delay_steps": ("steps", "delay from a command to the actuators",
+                               "choice: none stated in the paper [Controller]"),
     "controller.base_thrusters": ("-", "base under PD control (false: free-floating base)",
                                   "paper, Section 3.1"),
+    "actuators.limits": ("-", "commands saturate at the limits below (false: unlimited)",
+                         "choice: hardware classes [Actuators]"),
+    "actuators.base_force_limit": ("N", "base thrust per body axis",
+                                   "choice: 4 x 25 N hydrazine thrusters [Actuators]"),
+    "actuators.base_torque_limit": ("N m", "base torque",
+                                    "choice: 8 x 25 N thrusters at 0.5 m [Actuators]"),
+    "actuators.joint_torque_limit": ("N m", "torque of each arm joint",
+                                     "choice: harmonic-drive joint class [Actuators]"),
+    "actuators.base_lag": ("s", "time constant of the base actuators' lag (0: none)",
+                           "choice: fast valves [Actuators]"),
+    "actuators.joint_lag": ("s", "time constant of the joint motors' lag (0: none)",
+                            "choice: fast current loops [Actuators]"),
     "simulation.dt": ("s", "time step", "choice: convergence study [Simulation]"),
     "simulation.duration": ("s", "simulated time of a capture", "paper, Section 4"),
     "simulation.chunk_steps": ("steps", "steps per jitted chunk (memory bound)",
@@ -235,6 +273,8 @@ FIELD_DOCS: dict[str, tuple[str, str, str]] = {
                                            "most", "paper, Section 4.1"),
     "requirements.hold_time": ("s", "requirement 5: 1 and 4 held for at least",
                                "paper, Section 4.1"),
+    "requirements.judge_actuators": ("-", "requirement 6: every command within its limit",
+                                     "choice: not one of the paper's five [Requirements]"),
     "cost.reference_scales": ("m, rad, N, N m, N m, m/s, rad/s",
                               "Eq. 15 P_i1 = 1 / scale for e_T, e_R, u_T, u_R, u_J, e_Tt, "
                               "e_Rt", "choice: Section 4.1 thresholds and holding "

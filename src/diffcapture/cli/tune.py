@@ -6,8 +6,11 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from diffcapture.cli.common import (GRID_BEST, add_scenario_arguments, duration_words, floats,
-                                    scenario_from_args)
+from diffcapture.cli.common import (GRID_BEST, add_safety_arguments, add_scenario_arguments,
+                                    check_number, duration_words, floats, out_folder,
+                                    run_duration, scenario_from_args)
+
+TUNE_FILES = ("history.csv", "best.toml", "summary.json", "J_vs_iteration.png")
 from diffcapture.errors import ScenarioError
 from diffcapture.scenario import require
 from diffcapture.tune_options import GRADIENT_MODES, SCHEDULES, TuneOptions
@@ -105,6 +108,7 @@ def register(subparsers) -> None:
                         "its J under the same objective is drawn as a line on the plot and "
                         "reported in summary.json")
     add_scenario_arguments(p)
+    add_safety_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -138,6 +142,21 @@ def run(args) -> int:
     from diffcapture.tune import Tuner, parse_start, perturbed_starts
 
     scenario = scenario_from_args(args)
+    check_number("--iterations", args.iterations, lo=1, hi=1_000_000, integer=True)
+    if args.starts is not None:
+        check_number("--starts", args.starts, lo=1, hi=100_000, integer=True)
+    if args.robust_samples is not None:
+        check_number("--robust-samples", args.robust_samples, lo=1, hi=1_000_000,
+                     integer=True)
+    check_number("--spread", args.spread, lo=0, hi=10)
+    check_number("--seed", args.seed, lo=0, integer=True)
+    if args.robust:
+        for name in ("--robust-speeds", "--robust-rates", "--robust-directions"):
+            for v in floats(getattr(args, name[2:].replace("-", "_"))):
+                check_number(name, v, lo=-1e6, hi=1e6)
+    if args.chunk_steps is not None:
+        check_number("--chunk-steps", args.chunk_steps, lo=1, hi=10**6, integer=True)
+    run_duration(args, scenario)
     options = TuneOptions(
         iterations=args.iterations, learning_rate=args.lr, schedule=args.schedule,
         final_lr_fraction=args.final_lr_fraction, clip_norm=args.clip, per_arm=args.per_arm,
@@ -149,6 +168,8 @@ def run(args) -> int:
     texts = args.start or ([str(grid_best_path)] if grid_best_path.exists() else ["default"])
     grid_best = args.grid_best or (str(grid_best_path) if grid_best_path.exists() else None)
     given = [parse_start(t, scenario) for t in texts]
+    if grid_best:  # refused now, not after the tuning
+        load_gains(grid_best, scenario)
     n = args.starts if args.starts is not None else len(given)
     require(n >= len(given), "--starts", f">= the number of --start values ({len(given)})", n)
     extra = perturbed_starts(given[0], n - len(given) + 1, space, spread=args.spread,
@@ -161,8 +182,7 @@ def run(args) -> int:
            else as_batch(nominal_state(scenario, dtype), dtype))
     space.encode(jax.device_get(starts))  # refuses bad starts before any compile
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = out_folder(args, TUNE_FILES)
     bundle = build_model(scenario)
     tuner = Tuner(bundle, options)
     n_ics = int(ics.vx.shape[0])
@@ -187,6 +207,7 @@ def run(args) -> int:
               f"{duration_words(now - clock['t0'])}  ETA {eta}", flush=True)
 
     result = tuner.run(starts, ics, progress)
+    out.mkdir(parents=True, exist_ok=True)
     for msg in result.messages:
         if msg:
             print(msg)

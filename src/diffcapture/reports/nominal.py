@@ -18,7 +18,8 @@ from diffcapture.mjcf import ModelBundle
 from diffcapture.nominal import requirement_rows
 from diffcapture.plots.capture import write_figures
 from diffcapture.plots.style import ANIMATION_FILE, EXTRA_FIGURES, FIGURE_NAMES, figure_file
-from diffcapture.reports.common import GAIN_UNITS, json_safe, write_readme, write_text
+from diffcapture.reports.common import (GAIN_UNITS, json_safe, record_files, write_readme,
+                                        write_text)
 from diffcapture.reports.trajectory import (log_from_t0, verdicts_from_trajectory,  # noqa: F401
                                             write_trajectory)
 from diffcapture.requirements import MARGIN_DEFINITIONS
@@ -41,7 +42,7 @@ def format_table(rows: list[dict[str, Any]], ev: Evaluation, i: int = 0) -> str:
     for r in rows:
         lines.append(f"{r['requirement']:<{w[0]}}  {r['value']:<{w[1]}}  "
                      f"{r['threshold']:<{w[2]}}  {r['margin']:+7.3f}  "
-                     f"{'yes' if r['met'] else 'NO'}")
+                     f"{'not judged' if r['met'] is None else 'yes' if r['met'] else 'NO'}")
     verdict = "all requirements met" if ev.passed[i] else "requirements NOT all met"
     if ev.diverged[i]:
         verdict += " (the rollout diverged)"
@@ -143,12 +144,21 @@ def _readme_files(out: Path) -> dict[str, str]:
     return files
 
 
+def output_names(animation: bool = True, first_figure: int = 5) -> list[str]:
+    """The files `write_outputs` writes into its folder."""
+    names = [figure_file(first_figure + k, n) for k, n in enumerate(FIGURE_NAMES)]
+    names += [ANIMATION_FILE] if animation else []
+    names += [f"{name}.png" for name in EXTRA_FIGURES]
+    return names + [TRAJECTORY_FILE, GAINS_FILE, SUMMARY_FILE, "README.md"]
+
+
 def write_outputs(out: str | Path, bundle: ModelBundle, result: RolloutResult,
                   ev: Evaluation, tables: Mapping[str, Any], device: jax.Device,
                   timings: dict[str, Any], *, animation: bool = True) -> dict[str, Any]:
     """Writes figures, animation, trajectory.npz, gains.toml and summary.json into out."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    record_files(out / name for name in output_names(animation))
     s = bundle.scenario
     t0 = time.perf_counter()
     log = log_from_t0(result, bundle)
@@ -162,7 +172,7 @@ def write_outputs(out: str | Path, bundle: ModelBundle, result: RolloutResult,
     timings["total_s"] = timings["build_s"] + timings["simulate_s"] + timings["outputs_s"]
     rows = requirement_rows(result, ev, s)
     summary = summary_dict(result, ev, s, tables, rows, device, timings)
-    (out / SUMMARY_FILE).write_text(json.dumps(summary, indent=2) + "\n")
+    write_text(out / SUMMARY_FILE, json.dumps(summary, indent=2) + "\n")
     files = _readme_files(out)
     if not animation:
         files.pop(ANIMATION_FILE)
