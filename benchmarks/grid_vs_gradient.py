@@ -206,13 +206,11 @@ class Evaluator:
         import jax
         import jax.numpy as jnp
 
-        from diffcapture import (REQUIREMENTS, cost_eq15, requirement_margins,
-                                 requirement_penalty)
+        from diffcapture import cost_eq15, judged_margins, requirement_penalty
 
         acc = result.accumulators_tree()
         J, _ = cost_eq15(acc, self.scenario, self.duration)
-        margins = requirement_margins(acc, self.scenario, self.duration)
-        m = jnp.stack([margins[r] for r in REQUIREMENTS], -1)
+        m = judged_margins(acc, self.scenario, self.duration)
         penalty = jax.vmap(lambda mi, ei: requirement_penalty(
             mi, ei, self.duration, self.options))(m, jnp.asarray(acc.excess))
         return {"loss": np.asarray(J + penalty, float), "J": np.asarray(J, float),

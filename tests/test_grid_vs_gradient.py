@@ -108,7 +108,7 @@ def test_evaluator_scores_the_tuner_objective_from_run_batch_chunks(bundle, tune
     np.testing.assert_allclose(e["loss"], ref["loss"], rtol=1e-9)
     np.testing.assert_allclose(e["J"], ref["J"], rtol=1e-9)
     np.testing.assert_array_equal(e["passed"], ref["passed"])
-    assert np.all(e["loss"] > e["J"])  # short of the hold: the penalty counts
+    assert np.all(e["loss"] > e["J"])  # the target still moves (requirement 4): penalised
     # Compilation is timed apart, once per chunk size; the run time is the chunks'.
     assert set(ev.compile_s) == set(ev.batch_s) == {2}
     assert e["run_s"] >= 2 * ev.batch_s[2] > 0

@@ -52,7 +52,7 @@ _PUBLIC = {
     "run_nominal": "nominal",
     "repeated_nominal": "conditions",
     "Layout": "mjcf", "initial_state": "step", "make_template": "step",
-    "requirement_penalty": "objective",
+    "requirement_penalty": "objective", "judged_margins": "objective",
     "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",
     "write_history_csv": "reports.tuning",
     "plot_maps": "plots.maps", "plot_history": "plots.tuning",

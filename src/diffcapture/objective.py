@@ -48,6 +48,7 @@ from diffcapture.cost import cost_eq15
 from diffcapture.mjcf import ModelBundle
 from diffcapture.requirements import REQUIREMENTS, requirement_margins
 from diffcapture.rollout import simulate
+from diffcapture.scenario import Scenario
 from diffcapture.signals import SIGNAL_INDEX
 from diffcapture.errors import ScenarioError
 from diffcapture.tune_options import TuneOptions
@@ -137,6 +138,16 @@ class GainSpace:
         return np.concatenate(parts, -1)
 
 
+def judged_margins(acc, scenario: Scenario, duration: float) -> jax.Array:
+    """The requirement margins (..., R) in REQUIREMENTS order that the objective judges:
+    a manoeuvre shorter than the hold time cannot judge requirement 5 (the command line
+    asks for --allow-short), so its margin is +inf there, neither met nor failed."""
+    margins = requirement_margins(acc, scenario, duration)
+    if duration < scenario.requirements.hold_time:
+        margins["hold"] = jnp.full_like(margins["hold"], jnp.inf)
+    return jnp.stack([margins[r] for r in REQUIREMENTS], -1)
+
+
 def requirement_penalty(margins: jax.Array, excess: jax.Array, duration: float,
                         options: TuneOptions) -> jax.Array:
     """P of the module docstring from the stacked margins (R,) in REQUIREMENTS order and
@@ -164,8 +175,7 @@ def make_objective(bundle: ModelBundle, space: GainSpace, options: TuneOptions) 
         acc, state = simulate(bundle, gains, ic, duration=duration,
                               chunk_steps=options.chunk_steps, checkpoint=options.checkpoint)
         J, terms = cost_eq15(acc, s, duration)
-        margins = requirement_margins(acc, s, duration)
-        m = jnp.stack([margins[r] for r in REQUIREMENTS])
+        m = judged_margins(acc, s, duration)
         penalty = requirement_penalty(m, acc.excess, duration, options)
         return J, terms, penalty, m, state.diverged
 
