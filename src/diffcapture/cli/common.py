@@ -57,13 +57,15 @@ MAX_BATCH_LIMIT = 1_000_000
 def add_safety_arguments(p: argparse.ArgumentParser, *, duration: bool = True) -> None:
     """--force, --max-steps and --allow-short, shared by every job that simulates."""
     p.add_argument("--force", action="store_true",
-                   help="overwrite files in --out that this tool did not write")
+                   help="overwrite files in --out that this tool did not write (default: "
+                        "refuse, naming the file)")
     p.add_argument("--max-steps", type=int, metavar="N", default=None,
                    help=f"allow rollouts of up to N steps (default {DEFAULT_MAX_STEPS})")
     if duration:
         p.add_argument("--allow-short", action="store_true",
                        help="run a duration shorter than requirements.hold_time; "
-                            "requirement 5 (hold) is then reported as not judged")
+                            "requirement 5 (hold) is then reported as not judged (default: "
+                            "refuse such a duration)")
 
 
 def check_number(name: str, value, *, lo: float | None = None, hi: float | None = None,
