@@ -7,7 +7,7 @@ Measures, each in a fresh interpreter (median of --repeats):
 and, in this process with no persistent compilation cache, the compile time of the
 rollout chunk of a sweep (batch --batch, the CPU default of 64 rollouts a chunk) and of
 the nominal job (batch 1, logged): first call minus a second call of the same chunk.
-The compile figures are the ones the progress output quotes (`batch.COMPILE_SECONDS`).
+The compile figures are the ones the progress output quotes (`progress.COMPILE_SECONDS`).
 Writes a JSON file under benchmarks/results/ naming the device.
 
     python benchmarks/cli_latency.py                 # the CPU, float32 as the jobs run

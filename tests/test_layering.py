@@ -21,7 +21,7 @@ LAYERS = (
     "mjx_compat", "mjcf", "jacobians", "physics", "actuation", "contact", "control",
     "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
-    "gains_io", "grids", "chunk_store", "batch", "sweep", "objective", "tune", "nominal",
+    "gains_io", "grids", "chunk_store", "progress", "batch", "sweep", "objective", "tune", "nominal",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.actuators", "plots.scene",
     "plots.capture",

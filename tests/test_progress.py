@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import io
 
-from diffcapture.batch import COMPILE_SECONDS, ProgressBar
+from diffcapture.progress import COMPILE_SECONDS, ProgressBar
 
 
 class Clock:

@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from diffcapture import Scenario, cli
-from diffcapture.batch import ChunkLayout, IncompleteSweep, ProgressBar, run_batch
+from diffcapture.batch import ChunkLayout, IncompleteSweep, run_batch
+from diffcapture.progress import ProgressBar
 from diffcapture.conditions import (TABLE3_RATES_DEG_S, TABLE3_SPEEDS_CM_S, table3_layout,
                                     target_states)
 from diffcapture.errors import (EmptyRangeError, InvalidGainError, NegativeGainError,

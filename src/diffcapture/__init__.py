@@ -42,7 +42,7 @@ _PUBLIC = {
     "GainGrid": "grids", "table2_grid": "grids", "table2_gains": "grids",
     "load_grid": "grids", "grid_from_toml_data": "grids",
     "run_batch": "batch", "BatchRun": "batch", "ChunkLayout": "batch",
-    "ProgressBar": "batch", "estimate_seconds": "batch", "default_max_batch": "batch",
+    "ProgressBar": "progress", "estimate_seconds": "batch", "default_max_batch": "batch",
     "GridResult": "sweep", "ApplicabilityResult": "sweep", "run_grid": "sweep",
     "run_applicability": "sweep", "min_margin": "sweep",
     "TuneOptions": "tune_options", "GainSpace": "objective",

@@ -236,7 +236,7 @@ def run_in_parts(args, job):
 def progress_bar(args, label):
     if args.quiet:
         return None
-    from diffcapture.batch import ProgressBar
+    from diffcapture.progress import ProgressBar
 
     return ProgressBar(label)
 

@@ -25,7 +25,7 @@ DEFAULT_OUT = "runs/nominal"
 
 def _progress_printer(duration: float):
     """The rollout's progress(done_steps, total_steps) as a bar in simulated seconds."""
-    from diffcapture.batch import ProgressBar
+    from diffcapture.progress import ProgressBar
 
     bar = ProgressBar("nominal", unit="s simulated", chunked=False)
 
