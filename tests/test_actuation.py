@@ -88,8 +88,8 @@ def test_delay_hands_out_the_command_of_d_steps_ago():
 def tight_rollout():
     """0.2 s of the nominal capture with limits far below its impact demands."""
     s = Scenario()
-    s = s.replace(actuators=Actuators(base_force_limit=5.0, base_torque_limit=5.0,
-                                      joint_torque_limit=5.0))
+    s = s.replace(actuators=Actuators(limits=True, base_force_limit=5.0,
+                                      base_torque_limit=5.0, joint_torque_limit=5.0))
     bundle = build_model(s)
     gains = stack_gains([make_gains(s)])
     ic = jax.tree_util.tree_map(lambda x: x[None], TargetInitialState.from_scenario(s))

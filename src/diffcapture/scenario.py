@@ -269,8 +269,13 @@ class Actuators:
     actions in Eq. 15 but limits none of them).
 
     - `limits`: True clips every command at its limit inside the step (a smooth
-      saturation L tanh(u / L) when gradients are taken, see `rollout`); False leaves
-      them unlimited, the paper's idealisation.
+      saturation when gradients are taken, see `actuation`) and judges requirement 6.
+      False (the default) leaves them unlimited, the paper's idealisation: Section 3.1
+      gives no limits, and Table 2's sets with small virtual masses ask for up to 3.4
+      times the limits below at the impact (28 of its 35 sets exceed them, measured on
+      the 60 s grid), so a reproduction of the paper runs without them and the jobs
+      that ask what flight hardware can do (`--set actuators.limits=true`: robust
+      tuning, Monte-Carlo dispersions) switch them on.
     - `base_force_limit` 100 N per body axis and `base_torque_limit` 100 N m: a
       reaction-control system of 25 N-class hydrazine thrusters (the usual attitude and
       translation size on spacecraft of a few hundred kg), four per axis for force
@@ -288,7 +293,7 @@ class Actuators:
       and joint current loops (sub-ms) are fast beside the 2 ms step.
     """
 
-    limits: bool = True
+    limits: bool = False
     base_force_limit: float = 100.0
     base_torque_limit: float = 100.0
     joint_torque_limit: float = 100.0

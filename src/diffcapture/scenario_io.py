@@ -242,7 +242,7 @@ FIELD_DOCS: dict[str, tuple[str, str, str]] = {
     "controller.base_thrusters": ("-", "base under PD control (false: free-floating base)",
                                   "paper, Section 3.1"),
     "actuators.limits": ("-", "commands saturate at the limits below (false: unlimited)",
-                         "choice: hardware classes [Actuators]"),
+                         "choice: off, as in the paper [Actuators]"),
     "actuators.base_force_limit": ("N", "base thrust per body axis",
                                    "choice: 4 x 25 N hydrazine thrusters [Actuators]"),
     "actuators.base_torque_limit": ("N m", "base torque",
