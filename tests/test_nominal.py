@@ -111,13 +111,13 @@ def test_cli_refuses_a_bad_gain_before_simulating(tmp_path, capsys):
 def test_accumulators_from_samples_known_answers(scenario):
     """Force above 1 N until 1.0 s then 0; speed falling; one sample every 0.1 s."""
     t = 0.1 * np.arange(1, 21)
-    sig = np.zeros((20, len(SIGNALS)))
+    sig = np.zeros((20, len(signals.signal_names(scenario))))
     sig[:, SIGNAL_INDEX["contact_force_arm1"]] = np.where(t <= 1.0 + 1e-9, 5.0, 0.0)
     sig[:, SIGNAL_INDEX["target_speed"]] = 0.01 / t
     acc = signals.accumulators_from_samples(sig, t, 0.1, scenario,
                                             {"gap_arm1": 0.002, "target_speed": 0.05})
     k_f, k_v = SIGNAL_INDEX["contact_force_arm1"], SIGNAL_INDEX["target_speed"]
-    assert acc["peak"].shape == (1, len(SIGNALS))
+    assert acc["peak"].shape == (1, len(signals.signal_names(scenario)))
     assert acc["last_exceed"][0, k_f] == pytest.approx(1.0)
     assert acc["last_exceed"][0, k_v] == pytest.approx(1.9)  # 0.01 / t > 0.005 m/s
     assert acc["last_exceed"][0, SIGNAL_INDEX["contact_force_arm2"]] == -1.0
@@ -178,6 +178,9 @@ def test_summary_records_verdicts_costs_scenario_and_run(run, scenario):
     _, summary, stdout = run
     assert set(summary["requirements"]) == set(REQUIREMENTS)
     for name, req in summary["requirements"].items():
+        if name == "actuators":  # limits off by default: requirement 6 is not judged
+            assert req["margin"] is None and req["value"] == "not judged"
+            continue
         assert name in stdout and math.isfinite(req["margin"])
         if name == "hold":  # DURATION is shorter than the hold time (--allow-short)
             assert req["met"] is None and "not judged" in stdout
@@ -235,7 +238,7 @@ def test_trajectory_names_its_columns_and_starts_at_t0(run, scenario, bundle):
     ctrl_units = list(z["ctrl_units"])
     assert [ctrl_units[a] for a in lay.base_actuators] == ["N", "N", "N m"]
     assert all(ctrl_units[a] == "N m" for a in lay.joint_actuators.ravel())
-    assert list(z["signal_names"]) == list(SIGNALS)
+    assert list(z["signal_names"]) == list(signals.signal_names(scenario))
     assert dict(zip(z["signal_names"], z["signal_units"]))["target_speed"] == "m/s"
     # Row 0 is the initial state the scenario fixes: Q = 0, zero command, the target's
     # initial speed and rate, the plates initial_gap away with no force (exact values).

@@ -20,6 +20,7 @@ from conftest import SHORT_DURATION
 from diffcapture.control import make_gains, stack_gains
 from diffcapture.conditions import TargetInitialState
 from diffcapture.rollout import Rollout
+from diffcapture.signals import signal_names
 
 ROUNDING_RTOL = 1e-9
 ACC_FIELDS = ("peak", "integral", "last_exceed", "excess", "final", "first_contact",
@@ -151,9 +152,10 @@ def test_logs_present_and_decimated(runs, scenario, bundle):
     steps = int(round(SHORT_DURATION / scenario.simulation.dt))
     assert steps % every == 0  # so that the last sample is the final state
     n = steps // every
-    assert log["signals"].shape == (3, n, 12)
+    assert log["signals"].shape == (3, n, len(signal_names(scenario)))
     assert log["qpos"].shape == (3, n, bundle.mj_model.nq)
-    assert log["ctrl"].shape == (3, n, bundle.mj_model.nu)
+    assert log["qvel"].shape == (3, n, bundle.nv)
+    assert log["ctrl"].shape == log["command"].shape == (3, n, bundle.mj_model.nu)
     # The logged time is step * dt, or at worst a running sum of `steps` (< 1000) dt's:
     # at most 1000 roundings of 1.1e-16 relative (1.1e-13); 1e-12 bounds it.
     np.testing.assert_allclose(log["time"][0], every * scenario.simulation.dt

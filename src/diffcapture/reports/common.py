@@ -10,7 +10,7 @@ from typing import Any, Mapping
 import jax
 import numpy as np
 
-from diffcapture.outputs import record_written, write_text_file
+from diffcapture.outputs import MANIFEST_NAME, record_written, write_text_file
 
 
 def format_value(v: Any) -> str:
@@ -61,6 +61,8 @@ def write_readme(out: Path, title: str, files: Mapping[str, str]) -> None:
     """README.md in an output folder: one line per file saying what it is."""
     lines = [f"# {title}", "", "What each file in this folder is:", ""]
     lines += [f"- `{name}`: {text}." for name, text in files.items()]
+    lines.append(f"- `{MANIFEST_NAME}`: the list of files this tool wrote here; only those "
+                 "are ever replaced or removed by a later run.")
     write_text(Path(out) / "README.md", "\n".join(lines) + "\n")
 
 

@@ -22,7 +22,8 @@ from diffcapture.evaluation import Evaluation, evaluate
 from diffcapture.mjcf import ModelBundle
 from diffcapture.rollout import RolloutResult
 from diffcapture.scenario import Scenario
-from diffcapture.signals import (SIGNAL_UNITS, SIGNALS, accumulators_from_samples,
+from diffcapture.signals import (LOAD_PREFIX, SIGNAL_UNITS, accumulators_from_samples,
+                                 signal_names,
                                  initial_signals)
 
 TRAJECTORY_FORMAT = 3  # 2: t = 0 sample, names, units; 3: logged qvel and command
@@ -74,7 +75,7 @@ def log_from_t0(result: RolloutResult, bundle: ModelBundle, i: int = 0) -> dict[
     qpos, ctrl = np.asarray(log["qpos"][i]), np.asarray(log["ctrl"][i])
     qvel, command = np.asarray(log["qvel"][i]), np.asarray(log["command"][i])
     signals = {name: np.concatenate([[first.get(name, 0.0)], log["signals"][i, :, k]])
-               .astype(log["signals"].dtype) for k, name in enumerate(SIGNALS)}
+               .astype(log["signals"].dtype) for k, name in enumerate(signal_names(s))}
     return {"time": time.astype(log["time"].dtype),
             # a logged signal is evaluated at the state before the step that ends at
             # `time`; the t = 0 sample is the state at 0 itself
@@ -112,8 +113,8 @@ def write_trajectory(path: str | Path, result: RolloutResult, bundle: ModelBundl
               "log_every": np.asarray(s.simulation.log_every),
               "duration": np.asarray(result.duration),
               "diverged": np.asarray(bool(result.diverged[i])),
-              "signal_names": np.asarray(SIGNALS),
-              "signal_units": np.asarray([SIGNAL_UNITS[n] for n in SIGNALS]),
+              "signal_names": np.asarray(signal_names(s)),
+              "signal_units": np.asarray([_unit(n) for n in signal_names(s)]),
               "time_unit": np.asarray("s")}
     arrays.update({k: np.asarray(v) for k, v in cols.items()})
     arrays.update(log["signals"])
@@ -138,9 +139,10 @@ def verdicts_from_trajectory(npz_path: str | Path, scenario: Scenario) -> Evalua
     A verdict can therefore differ only where its margin is within those bounds of 0.
     """
     with np.load(npz_path) as z:
-        signals = np.stack([z[name] for name in SIGNALS], axis=-1)
+        names = signal_names(scenario)
+        signals = np.stack([z[name] for name in names], axis=-1)
         sample_dt = float(z["log_every"]) * float(z["dt"])
-        initial = {name: float(signals[0, k]) for k, name in enumerate(SIGNALS)
+        initial = {name: float(signals[0, k]) for k, name in enumerate(names)
                    if name in initial_signals(scenario)}
         acc = accumulators_from_samples(signals[1:], z["signal_time"][1:], sample_dt,
                                         scenario, initial)
@@ -150,3 +152,8 @@ def verdicts_from_trajectory(npz_path: str | Path, scenario: Scenario) -> Evalua
                                final_qvel=z["qvel_final"][None],
                                duration=float(z["duration"]))
     return evaluate(result, scenario)
+
+
+def _unit(signal: str) -> str:
+    """A signal's unit; an actuator load (|command| / limit) has none."""
+    return "1" if signal.startswith(LOAD_PREFIX) else SIGNAL_UNITS[signal]
