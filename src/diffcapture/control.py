@@ -165,11 +165,17 @@ def control_inputs(bundle: ModelBundle, d: mjx.Data,
     axis = d.xmat[lay.last_link_bodies][:, :2, 0]
     spring_push = d.qfrc_passive[lay.plate_dofs]  # generalized force on the plate slide
     A_el = jnp.concatenate([spring_push[:, None] * axis, jnp.zeros_like(spring_push)[:, None]], -1)
+    e_ll, e_B = X - X0, d.qpos[lay.base_dofs]
+    # Measured poses: the true ones plus the plant's constant measurement biases (none
+    # by default, when nothing is added).
+    if plant.endpoint_measurement_bias is not None:
+        e_ll = e_ll + jnp.asarray(plant.endpoint_measurement_bias, e_ll.dtype)
+    if plant.base_measurement_bias is not None:
+        e_B = e_B + jnp.asarray(plant.base_measurement_bias, e_B.dtype)
     return ControlInputs(
         H=H, bias=d.qfrc_bias, passive=d.qfrc_passive, J_ll=J, Jdot_qdot=Jdq,
-        e_ll=X - X0, edot_ll=J @ d.qvel, A_el=A_el,
-        e_B=d.qpos[lay.base_dofs], edot_B=d.qvel[lay.base_dofs],
-        base_angle=d.qpos[lay.base_dofs[2]],
+        e_ll=e_ll, edot_ll=J @ d.qvel, A_el=A_el,
+        e_B=e_B, edot_B=d.qvel[lay.base_dofs], base_angle=e_B[2],
     )
 
 

@@ -6,8 +6,8 @@ modelling choices (Section 4 leaves them to the simulation): the target's mass, 
 and centre-of-mass offset, the contact law's parameters, the plates' spring-dampers, the
 arms' pose at t = 0 (joint angles and mounting points, which set the lever arm of the
 contact points about the target's centre of mass), the controller's exchange with the
-plant (a zero-order hold and a delay, as in a co-simulation) and the actuators' limits
-and lag. Each leaf is an array with an optional leading batch axis.
+plant (a zero-order hold and a delay, as in a co-simulation), the actuators' limits
+and lag, and constant biases of the poses the controller measures. Each leaf is an array with an optional leading batch axis.
 
 Inside the jitted step, `plant_of(bundle, physics)` writes them into a copy of the MJX
 model (`body_mass`, `body_inertia`, `body_ipos`, `body_pos`, `body_quat`,
@@ -77,7 +77,10 @@ class Physics:
     (rad); mount_points (n_arms, 2) in the base frame (m); hold_steps () int, the
     controller's command is recomputed every hold_steps physics steps and held between;
     delay_steps () int, a command reaches the actuators delay_steps steps after it was
-    computed; actuators (ActuatorParams).
+    computed; actuators (ActuatorParams); base_measurement_bias (3,) (x m, y m,
+    attitude rad) and endpoint_measurement_bias (n_arms, 3) (x m, y m, angle rad): what
+    the controller's measured base and endpoint poses add to the true ones
+    (scenario.Controller).
     """
 
     target_mass: jax.Array
@@ -91,6 +94,8 @@ class Physics:
     hold_steps: jax.Array
     delay_steps: jax.Array
     actuators: ActuatorParams
+    base_measurement_bias: jax.Array
+    endpoint_measurement_bias: jax.Array
 
 
 def actuator_arrays(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +125,9 @@ def default_physics(s: Scenario) -> Physics:
         mount_points=f64(s.arms.mount_points),
         hold_steps=np.asarray(s.controller.period_steps, np.int32),
         delay_steps=np.asarray(s.controller.delay_steps, np.int32),
-        actuators=ActuatorParams(limits=limits, lag=lag))
+        actuators=ActuatorParams(limits=limits, lag=lag),
+        base_measurement_bias=f64(s.controller.base_measurement_bias),
+        endpoint_measurement_bias=f64(s.controller.endpoint_measurement_bias))
 
 
 def stack_physics(items: list[Physics]) -> Physics:
@@ -174,7 +181,8 @@ def check_physics(physics: Physics, bundle: ModelBundle) -> int:
                             "MJX's own contact keeps the solver weights of the model it "
                             "was built from")
     for name in _POSITIVE + _NON_NEGATIVE + ("target_com", "joint_angles", "mount_points",
-                                             "contact.exponent"):
+                                             "contact.exponent", "base_measurement_bias",
+                                             "endpoint_measurement_bias"):
         v = _leaf(physics, name)
         if not np.all(np.isfinite(v)):
             raise ScenarioError(f"physics.{name}: allowed finite numbers, got {v.ravel()[:3]}")
@@ -193,7 +201,8 @@ def check_physics(physics: Physics, bundle: ModelBundle) -> int:
     n_arms, n_links = s.arms.n_arms, s.arms.n_links
     shapes = {"joint_angles": (n_arms, n_links), "mount_points": (n_arms, 2),
               "target_com": (2,), "actuators.limits": (bundle.mj_model.nu,),
-              "actuators.lag": (bundle.mj_model.nu,)}
+              "actuators.lag": (bundle.mj_model.nu,), "base_measurement_bias": (3,),
+              "endpoint_measurement_bias": (n_arms, 3)}
     for name, shape in shapes.items():
         if _leaf(physics, name).shape[-len(shape):] != shape:
             raise ScenarioError(f"physics.{name}: allowed shape (..., "
@@ -237,18 +246,27 @@ class Plant:
     actuator_lag: Any  # (nu,)
     hold_steps: Any  # () int
     delay_steps: Any  # () int
+    base_measurement_bias: Any = None  # (3,); None: measured = true (no work)
+    endpoint_measurement_bias: Any = None  # (n_arms, 3); None: measured = true
+
+
+def _bias_constant(value) -> np.ndarray | None:
+    a = np.asarray(value, np.float64)
+    return a if np.any(a != 0) else None
 
 
 def scenario_plant(bundle: ModelBundle) -> Plant:
     """The scenario's own plant, from the bundle's constants (no extra work in the step)."""
     lay = bundle.layout
     limits, lag = actuator_arrays(bundle.scenario)
+    ctl = bundle.scenario.controller
     return Plant(model=bundle.mjx_model, contact=bundle.scenario.contact,
                  endpoint_initial_xy=lay.endpoint_initial_xy,
                  last_link_angle=lay.deployed_last_link_angle,
                  dof_damping=bundle.mj_model.dof_damping, actuator_limits=limits,
-                 actuator_lag=lag, hold_steps=bundle.scenario.controller.period_steps,
-                 delay_steps=bundle.scenario.controller.delay_steps)
+                 actuator_lag=lag, hold_steps=ctl.period_steps, delay_steps=ctl.delay_steps,
+                 base_measurement_bias=_bias_constant(ctl.base_measurement_bias),
+                 endpoint_measurement_bias=_bias_constant(ctl.endpoint_measurement_bias))
 
 
 def _quat_z(angle):
@@ -305,7 +323,9 @@ def physics_plant(bundle: ModelBundle, physics: Physics) -> Plant:
                  last_link_angle=jnp.sum(physics.joint_angles, -1), dof_damping=damping,
                  actuator_limits=physics.actuators.limits,
                  actuator_lag=physics.actuators.lag, hold_steps=physics.hold_steps,
-                 delay_steps=physics.delay_steps)
+                 delay_steps=physics.delay_steps,
+                 base_measurement_bias=physics.base_measurement_bias,
+                 endpoint_measurement_bias=physics.endpoint_measurement_bias)
 
 
 def plant_of(bundle: ModelBundle, physics: Physics | None) -> Plant:
@@ -349,6 +369,9 @@ def scenario_with_physics(s: Scenario, physics: Physics) -> Scenario:
         spring=dataclasses.replace(s.spring, stiffness=float(p.spring_stiffness),
                                    damping=float(p.spring_damping)),
         arms=dataclasses.replace(s.arms, joint_angles_deg=angles, mount_points=mounts),
-        controller=dataclasses.replace(s.controller, period_steps=int(p.hold_steps),
-                                       delay_steps=int(p.delay_steps)),
+        controller=dataclasses.replace(
+            s.controller, period_steps=int(p.hold_steps), delay_steps=int(p.delay_steps),
+            base_measurement_bias=tuple(float(v) for v in p.base_measurement_bias),
+            endpoint_measurement_bias=tuple(tuple(float(v) for v in row)
+                                            for row in p.endpoint_measurement_bias)),
         actuators=actuators)

@@ -254,6 +254,12 @@ class Controller:
       13). False makes the base free-floating: its three actuators stay silent, the arms
       keep their Impedance law unchanged, and nothing outside base, arms, plates and
       target acts, so the system's momentum is conserved (the momentum test's setting).
+    - `base_measurement_bias` (x m, y m, attitude rad) and `endpoint_measurement_bias`
+      (one (x m, y m, angle rad) per arm): constant errors of the base and last-link
+      endpoint poses the controller measures (its position errors and the attitude that
+      maps base forces to the body frame read true value + bias; velocities, H and J are
+      the true ones). Zero: the paper's perfect measurements; a calibration or navigation
+      error is constant over a 60 s capture, which the Monte-Carlo dispersions draw.
     """
 
     variant: str = "paper"
@@ -261,6 +267,9 @@ class Controller:
     period_steps: int = 1
     delay_steps: int = 0
     base_thrusters: bool = True
+    base_measurement_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    endpoint_measurement_bias: tuple[tuple[float, float, float], ...] = (
+        (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 
 
 @dataclass(frozen=True)
@@ -525,6 +534,18 @@ def validate(s: Scenario) -> None:
         _non_negative(f"actuators.{name}", getattr(act, name))
     require(isinstance(ctl.base_thrusters, bool), "controller.base_thrusters",
              "true or false", ctl.base_thrusters)
+    require(len(ctl.base_measurement_bias) == 3, "controller.base_measurement_bias",
+            "three numbers (x m, y m, attitude rad)", ctl.base_measurement_bias)
+    for v in ctl.base_measurement_bias:
+        _finite("controller.base_measurement_bias", v)
+    require(len(ctl.endpoint_measurement_bias) == arms.n_arms
+            and all(len(row) == 3 for row in ctl.endpoint_measurement_bias),
+            "controller.endpoint_measurement_bias",
+            f"one (x m, y m, angle rad) triple per arm ({arms.n_arms})",
+            ctl.endpoint_measurement_bias)
+    for row in ctl.endpoint_measurement_bias:
+        for v in row:
+            _finite("controller.endpoint_measurement_bias", v)
     sim = s.simulation
     _positive("simulation.dt", sim.dt)
     require(sim.dt <= 0.01, "simulation.dt", "<= 0.01 s (the plate spring's period is 21 ms)",
