@@ -22,13 +22,15 @@ LAYERS = (
     "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
     "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal",
+    "dispersions", "montecarlo",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.scene", "plots.capture",
-    "plots.maps", "plots.tuning",
+    "plots.maps", "plots.tuning", "plots.montecarlo",
     "reports", "reports.common", "reports.sweeps", "reports.nominal", "reports.tuning",
+    "reports.montecarlo",
     # the command line
     "cli.common", "cli.nominal", "cli.grid", "cli.range", "cli.tune", "cli.scenario",
-    "cli.export_mjcf", "cli", "cli.__main__",
+    "cli.export_mjcf", "cli.montecarlo", "cli", "cli.__main__",
 )
 LIBRARY = LAYERS[:LAYERS.index("plots")]
 HOST_ONLY_IMPORTS = ("argparse", "matplotlib")
