@@ -28,7 +28,9 @@ def plot_histograms(result: MonteCarloResult, path: str | Path) -> None:
         for label, ev in zip(result.names, result.evaluations):
             v = _finite(ev.J if name == "J" else ev.margins[name])
             if v.size:
-                ax.hist(v, bins=30, alpha=0.55, label=label)
+                # a margin every sample shares (e.g. 1: no force left) gets one visible bar
+                span = (v.min() - 0.5, v.max() + 0.5) if np.ptp(v) == 0 else None
+                ax.hist(v, bins=30, range=span, alpha=0.55, label=label)
         if name != "J":
             ax.axvline(0.0, color="tab:red", ls="--", lw=1.0)
         ax.set_title("J (Eq. 15)" if name == "J" else f"margin: {name}", fontsize=9)
