@@ -200,6 +200,8 @@ def test_wilson_interval_hand_computed():
     # k = 0: (0, z^2 / (n + z^2)) = (0, 3.84146 / 13.84146) = (0, 0.27753)
     lo, hi = wilson_interval(0, 10)
     assert lo == 0.0 and abs(hi - 0.27753) < 5e-6
+    lo, hi = wilson_interval(10, 10)  # the mirror image: (1 - 0.27753, 1)
+    assert hi == 1.0 and abs(lo - (1 - 0.27753)) < 5e-6
     # the half-width table: at p = 1/2 Wilson's half-width is exactly the Wald
     # z sqrt(p(1-p)/N) (~1/sqrt(N)) over sqrt(1 + z^2/N)
     t = half_width_table(0.5)
