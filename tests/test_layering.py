@@ -21,16 +21,16 @@ LAYERS = (
     "mjx_compat", "mjcf", "jacobians", "physics", "actuation", "contact", "control",
     "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
-    "gains_io", "grids", "chunk_store", "progress", "batch", "sweep", "objective", "tune", "nominal",
+    "gains_io", "grids", "chunk_store", "progress", "batch", "sweep", "objective", "tune",
+    "nominal", "dispersions", "montecarlo",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.actuators", "plots.scene",
-    "plots.capture",
-    "plots.maps", "plots.tuning",
+    "plots.capture", "plots.maps", "plots.tuning", "plots.montecarlo",
     "reports", "reports.common", "reports.trajectory", "reports.sweeps", "reports.nominal",
-    "reports.tuning",
+    "reports.tuning", "reports.montecarlo",
     # the command line
     "cli.common", "cli.nominal", "cli.grid", "cli.range", "cli.tune", "cli.scenario",
-    "cli.export_mjcf", "cli", "cli.__main__",
+    "cli.export_mjcf", "cli.montecarlo", "cli", "cli.__main__",
 )
 LIBRARY = LAYERS[:LAYERS.index("plots")]
 HOST_ONLY_IMPORTS = ("argparse", "matplotlib")
