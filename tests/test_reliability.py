@@ -85,8 +85,11 @@ def _bad_values(kind):
             "str": ("1", "true", '"nonsense"', "nan", '["penalty"]')}[kind]
 
 
+# Integer fields for which 0 is a valid value (no delay), so "0" is not a bad one there.
+ZERO_ALLOWED = {"controller.delay_steps"}
 SCALAR_CASES = [(f"{s}.{k}", v) for s, k, kind in _scenario_fields()
-                for v in _bad_values(kind)]
+                for v in _bad_values(kind)
+                if not (v == "0" and f"{s}.{k}" in ZERO_ALLOWED)]
 TUPLE_CASES = [
     ("arms.mount_points", "[0.5, 0.5]"), ("arms.mount_points", "[[0.5, 0.5]]"),
     ("arms.mount_points", '[[0.5, "a"], [0.5, -0.5]]'),
