@@ -334,7 +334,8 @@ def test_two_gain_sets_share_the_samples(scenario, mc):
 
 def test_command_writes_every_file(tmp_path, mc):
     out = tmp_path / "mc"
-    assert cli_main(["montecarlo", "-n", "2", "--duration", str(DURATION), "--quiet",
+    assert cli_main(["montecarlo", "-n", "2", "--duration", str(DURATION), "--allow-short",
+                     "--quiet",
                      "--worst", "1", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_samples"] == 2 and summary["seed"] == 16

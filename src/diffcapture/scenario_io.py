@@ -241,6 +241,12 @@ FIELD_DOCS: dict[str, tuple[str, str, str]] = {
                                "choice: none stated in the paper [Controller]"),
     "controller.base_thrusters": ("-", "base under PD control (false: free-floating base)",
                                   "paper, Section 3.1"),
+    "controller.base_measurement_bias": ("m, m, rad", "constant error of the measured base "
+                                         "pose (x, y, attitude)",
+                                         "choice: none (perfect sensing) [Controller]"),
+    "controller.endpoint_measurement_bias": ("m, m, rad", "constant error of each measured "
+                                             "endpoint pose (x, y, angle), per arm",
+                                             "choice: none (perfect sensing) [Controller]"),
     "actuators.limits": ("-", "commands saturate at the limits below (false: unlimited)",
                          "choice: off, as in the paper [Actuators]"),
     "actuators.base_force_limit": ("N", "base thrust per body axis",

@@ -72,7 +72,7 @@ def run(args) -> int:
     from diffcapture.dispersions import default_spec_path, draw_samples, load_spec
     from diffcapture.montecarlo import run_montecarlo
     from diffcapture.plots.montecarlo import plot_histograms, plot_success_vs_parameters
-    from diffcapture.reports.common import device_info
+    from diffcapture.reports.common import device_info, record_files
     from diffcapture.reports.montecarlo import (HISTOGRAMS, SUCCESS_VS_PARAMETERS,
                                                 write_montecarlo_outputs)
 
@@ -106,6 +106,7 @@ def run(args) -> int:
                "n_chunks": result.run.layout.n_chunks}
     summary = write_montecarlo_outputs(out, result, spec, device_info(result.run.n_devices),
                                        n_worst=args.worst, timings=timings)
+    record_files([out / HISTOGRAMS, out / SUCCESS_VS_PARAMETERS])
     plot_histograms(result, out / HISTOGRAMS)
     plot_success_vs_parameters(result, out / SUCCESS_VS_PARAMETERS)
     for name, s in summary["gain_sets"].items():
