@@ -21,14 +21,16 @@ LAYERS = (
     "mjx_compat", "mjcf", "jacobians", "physics", "actuation", "contact", "control",
     "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
-    "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal",
+    "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal", "calibration",
+    "calibration_analysis",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.scene", "plots.capture",
-    "plots.maps", "plots.tuning",
+    "plots.maps", "plots.tuning", "plots.calibration",
     "reports", "reports.common", "reports.sweeps", "reports.nominal", "reports.tuning",
+    "reports.calibration",
     # the command line
     "cli.common", "cli.nominal", "cli.grid", "cli.range", "cli.tune", "cli.scenario",
-    "cli.export_mjcf", "cli", "cli.__main__",
+    "cli.export_mjcf", "cli.calibrate", "cli", "cli.__main__",
 )
 LIBRARY = LAYERS[:LAYERS.index("plots")]
 HOST_ONLY_IMPORTS = ("argparse", "matplotlib")

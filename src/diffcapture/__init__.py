@@ -56,6 +56,12 @@ _PUBLIC = {
     "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",
     "write_history_csv": "reports.tuning",
     "plot_maps": "plots.maps", "plot_history": "plots.tuning",
+    "CHOICES": "calibration", "sample_design": "calibration",
+    "run_calibration": "calibration", "CalibrationResult": "calibration",
+    "scenario_design": "calibration", "pareto_front": "calibration_analysis",
+    "chosen_point": "calibration_analysis", "sensitivity": "calibration_analysis",
+    "write_calibration_outputs": "reports.calibration",
+    "plot_calibration": "plots.calibration",
 }
 
 __all__ = sorted(_PUBLIC)

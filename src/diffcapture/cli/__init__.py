@@ -13,7 +13,7 @@ import sys
 from diffcapture.errors import ScenarioError
 
 # Subcommand modules of this package, in the order `--help` lists them.
-COMMANDS = ("nominal", "grid", "range", "tune", "scenario", "export_mjcf")
+COMMANDS = ("nominal", "grid", "range", "tune", "calibrate", "scenario", "export_mjcf")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,89 @@
+"""Calibration figures: Table 2 agreement against the nominal-narrative error (with its
+Pareto front and the chosen point), the sensitivity of every outcome to every choice (a
+rank-correlation heatmap), and binned means of both scores over each choice."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after the non-interactive backend)
+import numpy as np  # noqa: E402
+
+from diffcapture.calibration import CHOICE_NAMES, CalibrationResult  # noqa: E402
+from diffcapture.calibration_analysis import (binned_means, chosen_point,  # noqa: E402
+                                              pareto_front, sensitivity)
+
+
+def plot_pareto(res: CalibrationResult, path: Path) -> Path:
+    front = pareto_front(res.agreement, res.narrative_error)
+    chosen = chosen_point(res)
+    fig, ax = plt.subplots(figsize=(6.4, 4.4), constrained_layout=True)
+    ok = res.worst_case_ok
+    jitter = np.random.default_rng(0).uniform(-0.2, 0.2, len(res.agreement))
+    ax.scatter(res.narrative_error[~ok], res.agreement[~ok] + jitter[~ok], s=6, c="0.6",
+               label="worst case not as in the paper")
+    ax.scatter(res.narrative_error[ok], res.agreement[ok] + jitter[ok], s=8, c="#2c7fb8",
+               label="worst case as in the paper")
+    ax.plot(res.narrative_error[front], res.agreement[front], "-o", c="#d95f0e", ms=4,
+            label="Pareto front")
+    ax.plot(res.narrative_error[chosen], res.agreement[chosen], "*", c="k", ms=14,
+            label=f"chosen ({chosen})")
+    ax.axvline(0.2, ls=":", c="k", lw=0.8)
+    ax.axhline(32, ls=":", c="k", lw=0.8)
+    ax.set_xlabel("nominal-narrative error (largest relative error)")
+    ax.set_ylabel(f"Table 2 agreement (of {res.table2_passed.shape[1]})")
+    ax.legend(fontsize=7, loc="lower left")
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_sensitivity(res: CalibrationResult, path: Path) -> Path:
+    sens = sensitivity(res)
+    names = list(sens)
+    m = np.array([[sens[o][c] for c in CHOICE_NAMES] for o in names])
+    fig, ax = plt.subplots(figsize=(7.5, 0.22 * len(names) + 2.0), constrained_layout=True)
+    im = ax.imshow(np.nan_to_num(m), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
+    ax.set_xticks(range(len(CHOICE_NAMES)), CHOICE_NAMES, rotation=60, ha="right",
+                  fontsize=7)
+    ax.set_yticks(range(len(names)), names, fontsize=6)
+    fig.colorbar(im, ax=ax, label="Spearman rank correlation")
+    ax.set_title("Sensitivity of each outcome to each choice", fontsize=9)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_binned(res: CalibrationResult, path: Path, bins: int = 5) -> Path:
+    k = len(CHOICE_NAMES)
+    cols = 4
+    rows = -(-k // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 2.3 * rows),
+                             constrained_layout=True, squeeze=False)
+    for ax, name in zip(axes.ravel(), CHOICE_NAMES):
+        x, agree = binned_means(res.design[name], res.agreement, bins)
+        _, err = binned_means(res.design[name], res.narrative_error, bins)
+        ax.plot(x, agree, "-o", c="#2c7fb8", ms=3)
+        ax.set_ylabel("mean agreement", color="#2c7fb8", fontsize=7)
+        twin = ax.twinx()
+        twin.plot(x, err, "-s", c="#d95f0e", ms=3)
+        twin.set_ylabel("mean narrative error", color="#d95f0e", fontsize=7)
+        ax.set_xlabel(name, fontsize=8)
+        ax.tick_params(labelsize=6)
+        twin.tick_params(labelsize=6)
+    for ax in axes.ravel()[k:]:
+        ax.set_visible(False)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+def plot_calibration(res: CalibrationResult, out: str | Path) -> list[Path]:
+    """pareto.png, sensitivity.png and binned_means.png in out."""
+    out = Path(out)
+    return [plot_pareto(res, out / "pareto.png"),
+            plot_sensitivity(res, out / "sensitivity.png"),
+            plot_binned(res, out / "binned_means.png")]
