@@ -56,7 +56,7 @@ def test_scenario_design_maps_back_to_the_scenarios_own_physics_and_gains():
     ulps, so 1e-12 relative is a generous bound."""
     s = Scenario()
     d = cal.scenario_design(s)
-    p = cal.jax_index(cal.design_physics(s, d), 0)
+    p = cal.physics_element(cal.design_physics(s, d), 0)
     ref = default_physics(s)
     np.testing.assert_allclose(p.joint_angles, ref.joint_angles, rtol=0, atol=1e-12)
     np.testing.assert_allclose(p.mount_points, ref.mount_points, rtol=0, atol=1e-15)
@@ -216,3 +216,33 @@ def test_calibrate_refuses_bad_input_in_one_line(flag, value, tmp_path, capsys):
     rc = cli.main(["calibrate", flag, value, "--out", str(tmp_path), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and flag in err[0] and "allowed" in err[0]
+
+
+def test_score_reads_each_combinations_own_nominal_and_worst_elements():
+    """A constructed evaluation of 3 combinations x 37 elements (Table 2, a separate
+    nominal element, the worst case) whose values encode (combination, element)."""
+    from diffcapture.evaluation import Evaluation
+    from diffcapture.requirements import REQUIREMENTS
+
+    n, m, i_nominal, i_worst = 3, 37, 35, 36
+    comb = np.repeat(np.arange(n), m)
+    elem = np.tile(np.arange(m), n)
+    paper = np.asarray(table2_grid(Scenario()).paper_pass)
+    # combination c passes exactly the first 10 c sets of Table 2, fails the rest
+    passed = (elem < 35) & (elem < 10 * comb)
+    lost = np.stack([100.0 * comb + elem, 200.0 * comb + elem], 1)
+    hold = 300.0 * comb + elem
+    met = {k: np.zeros(n * m, bool) for k in REQUIREMENTS}
+    met["contact_force"] = (elem == i_worst) & (comb != 1)
+    ev = Evaluation(met=met, margins={}, passed=passed, hold_from=hold,
+                    contact_lost_at=lost, diverged=np.zeros(n * m, bool),
+                    terms=np.zeros((n * m, 7)), J=np.zeros(n * m))
+    design = cal.sample_design(n, seed=0)
+    res = cal.score(ev, n, paper, i_nominal, i_worst, design, None, 60.0)
+    expected = [int(np.sum((np.arange(35) < 10 * c) == paper)) for c in range(n)]
+    assert res.agreement.tolist() == expected
+    assert res.contact_lost[:, 0].tolist() == [100.0 * c + i_nominal for c in range(n)]
+    assert res.contact_lost[:, 1].tolist() == [200.0 * c + i_nominal for c in range(n)]
+    assert res.hold_from.tolist() == [300.0 * c + i_nominal for c in range(n)]
+    assert res.worst_case_ok.tolist() == [True, False, True]
+    assert res.table2_passed.shape == (n, 35)

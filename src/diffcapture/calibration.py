@@ -310,7 +310,7 @@ def run_calibration(s: Scenario, design: dict[str, np.ndarray], *,
     gains = gains_batch(all_rows, s.arms.n_arms)
     ics = target_states(np.tile(d, n), np.tile(v, n), np.tile(w, n))
     per_combination = design_physics(s, design)
-    physics = jax_repeat(per_combination, m)
+    physics = repeat_physics(per_combination, m)
     run = run_batch(s, gains, ics, physics=physics, duration=duration, max_batch=max_batch,
                     cache_dir=cache_dir, progress=progress, devices=devices, part=part)
     ev = evaluate(run.result, s)
@@ -318,7 +318,7 @@ def run_calibration(s: Scenario, design: dict[str, np.ndarray], *,
     return score(ev, n, paper, i_nominal, i_worst, design, run, run.result.duration)
 
 
-def jax_repeat(physics: Physics, m: int) -> Physics:
+def repeat_physics(physics: Physics, m: int) -> Physics:
     """Each element of a Physics batch repeated m times in a row (numpy)."""
     return jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), m, axis=0), physics)
 
@@ -326,12 +326,12 @@ def jax_repeat(physics: Physics, m: int) -> Physics:
 def scenario_of(s: Scenario, res: CalibrationResult, i: int) -> Scenario:
     """The scenario of combination i (its physics and base PD as the scenario's own)."""
     one = {k: v[i:i + 1] for k, v in res.design.items()}
-    p = jax_index(design_physics(s, one), 0)
+    p = physics_element(design_physics(s, one), 0)
     pd = {k: float(v[0]) for k, v in design_base_pd(one).items()}
     out = scenario_with_physics(s, p)
     return out.replace(base_pd=dataclasses.replace(out.base_pd, **pd))
 
 
-def jax_index(physics: Physics, i: int) -> Physics:
+def physics_element(physics: Physics, i: int) -> Physics:
     """Element i of a Physics batch (numpy)."""
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[i], physics)

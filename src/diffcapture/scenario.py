@@ -206,18 +206,29 @@ class Contact:
 class BasePD:
     """Base PD gains (Eqs. 7-8). The paper takes them from its ref. [8] without values.
 
-    Chosen: K_pT = K_pR = 2.5 s^-2, K_dT = K_dR = 3.16 s^-1, a critically damped loop of
-    1.58 rad/s (a 4 s period), slow beside the impact and fast enough to keep the base of
-    the nominal case within a few centimetres and a degree while the arms take the
-    target's momentum. Calibrated on Table 2 only (docs/calibration.md); 1 / 2 left the
-    m_T = 100 rows at 2.9-3.0 deg of attitude and 0.1 / 0.6 let the base drift 20 cm in
-    an independent run of the same law.
+    Designed as an acceleration-level loop e'' + K_d e' + K_p e = 0 from a bandwidth w
+    and a damping ratio zeta (K_p = w^2, K_d = 2 zeta w), the same for translation and
+    rotation:
+    - w = 1.58 rad/s (K_p = 2.5 s^-2, a 4 s period): slow beside the impact and fast
+      enough to keep the base of the nominal case within a few centimetres and a degree
+      while the arms take the target's momentum; 1 rad/s left the m_T = 100 rows at
+      2.9-3.0 deg of attitude and 0.3 rad/s (0.1 / 0.6) let the base drift 20 cm in an
+      independent run of the same law.
+    - zeta = 0.7 (K_d = 2.2136 s^-1): the textbook second-order design point (about 5 %
+      overshoot, the fastest settling to within 5 % for its bandwidth), and an
+      underdamped loop, as the "periodic-like behaviour" of the base's displacement and
+      attitude in the paper's Figs. 7-8 suggests; a critically damped loop (zeta = 1,
+      K_d = 3.16, the earlier default) has no oscillation of its own. Measured
+      (docs/calibration.md, float32, 60 s): Table 2's verdicts unchanged (24 of 35),
+      the nominal narrative unchanged to 0.2 s, and the worst case (12.5 cm/s, 3 deg/s)
+      now exceeds requirement 3 slightly (5.3 cm, 2.1 deg), as the paper reports,
+      where zeta = 1 kept it inside (4.4 cm, 1.8 deg).
     """
 
     kp_T: float = 2.5
     kp_R: float = 2.5
-    kd_T: float = 3.16
-    kd_R: float = 3.16
+    kd_T: float = 2.2136
+    kd_R: float = 2.2136
 
 
 @dataclass(frozen=True)
