@@ -46,7 +46,9 @@ def plot_sensitivity(res: CalibrationResult, path: Path) -> Path:
     names = list(sens)
     m = np.array([[sens[o][c] for c in CHOICE_NAMES] for o in names])
     fig, ax = plt.subplots(figsize=(7.5, 0.22 * len(names) + 2.0), constrained_layout=True)
-    im = ax.imshow(np.nan_to_num(m), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
+    # grey: an outcome that did not vary (no correlation defined)
+    cmap = plt.get_cmap("RdBu_r").with_extremes(bad="0.8")
+    im = ax.imshow(np.ma.masked_invalid(m), cmap=cmap, vmin=-1, vmax=1, aspect="auto")
     ax.set_xticks(range(len(CHOICE_NAMES)), CHOICE_NAMES, rotation=60, ha="right",
                   fontsize=7)
     ax.set_yticks(range(len(names)), names, fontsize=6)
