@@ -22,15 +22,15 @@ LAYERS = (
     "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
     "gains_io", "grids", "chunk_store", "progress", "batch", "sweep", "objective", "tune",
-    "nominal", "dispersions", "montecarlo",
+    "nominal", "dispersions", "montecarlo", "calibration", "calibration_analysis",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.actuators", "plots.scene",
-    "plots.capture", "plots.maps", "plots.tuning", "plots.montecarlo",
+    "plots.capture", "plots.maps", "plots.tuning", "plots.montecarlo", "plots.calibration",
     "reports", "reports.common", "reports.trajectory", "reports.sweeps", "reports.nominal",
-    "reports.tuning", "reports.montecarlo",
+    "reports.tuning", "reports.montecarlo", "reports.calibration",
     # the command line
     "cli.common", "cli.nominal", "cli.grid", "cli.range", "cli.tune", "cli.scenario",
-    "cli.export_mjcf", "cli.montecarlo", "cli", "cli.__main__",
+    "cli.export_mjcf", "cli.montecarlo", "cli.calibrate", "cli", "cli.__main__",
 )
 LIBRARY = LAYERS[:LAYERS.index("plots")]
 HOST_ONLY_IMPORTS = ("argparse", "matplotlib")

@@ -14,7 +14,7 @@ import sys
 from diffcapture.errors import ScenarioError
 
 # Subcommand modules of this package, in the order `--help` lists them.
-COMMANDS = ("nominal", "grid", "range", "tune", "montecarlo", "scenario",
+COMMANDS = ("nominal", "grid", "range", "tune", "montecarlo", "calibrate", "scenario",
             "export_mjcf")
 
 
