@@ -21,10 +21,10 @@ LAYERS = (
     "mjx_compat", "mjcf", "jacobians", "physics", "actuation", "contact", "control",
     "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
-    "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal",
+    "gains_io", "grids", "batch", "sweep", "objective", "tune", "search", "nominal",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.scene", "plots.capture",
-    "plots.maps", "plots.tuning",
+    "plots.maps", "plots.tuning", "plots.search",
     "reports", "reports.common", "reports.sweeps", "reports.nominal", "reports.tuning",
     # the command line
     "cli.common", "cli.nominal", "cli.grid", "cli.range", "cli.tune", "cli.scenario",

@@ -20,8 +20,17 @@ is piecewise constant in the gains (its gradient is zero), so while it is violat
 smooth surrogate S_hold, the time mean of the accumulated squared relative excess of the
 contact forces, the target speed and the target rate over their thresholds
 (`Accumulators.excess`), stands in for it: it falls as the target is slowed sooner and
-the contact forces settle below 1 N sooner. Robust mode averages the loss over a set of
-target initial states.
+the contact forces settle below 1 N sooner. Robust mode aggregates the loss over a set of
+target initial states: their mean, or their CVaR at level alpha (`cvar`: the mean of the
+worst alpha fraction, alpha = 1 being the mean), which tunes for the hardest part of the
+capture envelope rather than its average.
+
+Truncated gradients (`differentiated_s`): the first T_d seconds are simulated with the
+gains' tangents, the rest with the state and the gains under `jax.lax.stop_gradient`, so
+the later chunks carry only the accumulators' (cheap) tangent and, in forward mode, run
+once for every direction. The loss is unchanged; its gradient keeps the effect of the gains
+on the accumulated signals up to T_d only (benchmarks/robust_tuning.py measures whether it
+still points downhill).
 
 Gradients come from `rollout.simulate(..., checkpoint=True)`: a scan over
 `jax.checkpoint`-ed chunks, so reverse mode stores one state per chunk and recomputes
@@ -32,6 +41,7 @@ best finite iterate, while the others go on (updates are masked per start).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -47,8 +57,9 @@ from diffcapture.control import (BASE_PD_FIELDS, IMPEDANCE_FIELDS, BasePDGains, 
 from diffcapture.cost import cost_eq15
 from diffcapture.mjcf import ModelBundle
 from diffcapture.requirements import REQUIREMENTS, requirement_margins
-from diffcapture.rollout import simulate
-from diffcapture.signals import SIGNAL_INDEX
+from diffcapture.rollout import chunk_body, simulate, time_chunks
+from diffcapture.signals import SIGNAL_INDEX, initial_accumulators, signal_thresholds
+from diffcapture.step import initial_state, make_template
 from diffcapture.errors import ScenarioError
 from diffcapture.tune_options import TuneOptions
 
@@ -136,6 +147,64 @@ class GainSpace:
             parts.append(np.asarray(tree["log_base_pd"]))
         return np.concatenate(parts, -1)
 
+    def unflatten(self, flat) -> dict:
+        """params (one start, numpy) from a flat (P,) vector in the order of `names`."""
+        flat = np.asarray(flat)
+        n_imp = 6 * (self.n_arms if self.per_arm else 1)
+        imp = flat[:n_imp]
+        params = {"log_impedance": imp.reshape(self.n_arms, 6) if self.per_arm else imp}
+        if self.tune_base_pd:
+            params["log_base_pd"] = flat[n_imp:]
+        return params
+
+
+def cvar(values: jax.Array, alpha: float) -> jax.Array:
+    """Conditional value at risk of the last axis: the mean of its worst (largest) alpha
+    fraction, a fractional last element weighted by what remains (alpha * N need not be
+    whole); alpha = 1 gives the mean, alpha -> 0 the maximum. Differentiable (a sort)."""
+    if not 0 < alpha <= 1:
+        raise ScenarioError(f"cvar alpha = {alpha!r}: allowed 0 < alpha <= 1")
+    n = values.shape[-1]
+    worst = -jnp.sort(-values, axis=-1)  # descending
+    k = alpha * n
+    weight = jnp.clip(k - jnp.arange(n, dtype=values.dtype), 0.0, 1.0)
+    return jnp.sum(worst * weight, -1) / k
+
+
+def simulate_truncated(bundle: ModelBundle, gains: Gains, ic: TargetInitialState, *,
+                       duration: float, differentiated_s: float,
+                       chunk_steps: int | None = None, checkpoint: bool = True):
+    """`rollout.simulate` (smooth saturation, the scenario's physics) whose gradient
+    follows the gains through the chunks that start before `differentiated_s` only (the
+    module docstring). Returns (Accumulators, SimState), equal to simulate's."""
+    s = bundle.scenario
+    dtype = jnp.result_type(float)
+    total_steps, chunk, n_chunks = time_chunks(s, duration, chunk_steps, None)
+    n_diff = min(n_chunks, max(1, math.ceil(differentiated_s / (chunk * s.simulation.dt))))
+    body = chunk_body(bundle, chunk, None, saturation="smooth")
+    template = make_template(bundle, dtype)
+    thresholds = signal_thresholds(s, dtype)
+    total = jnp.asarray(total_steps, jnp.int32)
+
+    def run_chunk(g, carry):
+        state, acc = carry
+        state, acc, _ = body(g, state, acc, template, thresholds, total, None)
+        return state, acc
+
+    if checkpoint:
+        run_chunk = jax.checkpoint(run_chunk)
+    carry = (initial_state(bundle, ic, dtype, None), initial_accumulators(s, dtype))
+    carry, _ = jax.lax.scan(lambda c, _: (run_chunk(gains, c), None), carry, None,
+                            length=n_diff)
+    if n_diff < n_chunks:
+        frozen = jax.lax.stop_gradient(gains)
+        state, acc = carry
+        carry = (jax.lax.stop_gradient(state), acc)
+        carry, _ = jax.lax.scan(lambda c, _: (run_chunk(frozen, c), None), carry, None,
+                                length=n_chunks - n_diff)
+    acc, state = carry[1], carry[0]
+    return acc, state
+
 
 def requirement_penalty(margins: jax.Array, excess: jax.Array, duration: float,
                         options: TuneOptions) -> jax.Array:
@@ -148,11 +217,14 @@ def requirement_penalty(margins: jax.Array, excess: jax.Array, duration: float,
     return penalty + options.hold_weight * jnp.where(hold_violated, surrogate, 0.0)
 
 
-def make_objective(bundle: ModelBundle, space: GainSpace, options: TuneOptions) -> Callable:
+def make_objective(bundle: ModelBundle, space: GainSpace, options: TuneOptions, *,
+                   alpha: float = 1.0, differentiated_s: float | None = None) -> Callable:
     """objective(params, fixed, ics) -> (loss, aux) for one start over N initial states.
 
     params: one start's log gains; fixed: that start's Gains (untuned fields); ics: a
-    TargetInitialState with a leading axis (N,). loss is the mean over the ICs of J + P;
+    TargetInitialState with a leading axis (N,). loss is the CVaR at level `alpha` (1: the
+    mean) over the ICs of J + P, its gradient truncated after `differentiated_s` seconds
+    when given (module docstring);
     aux holds the IC means of J, the Eq. 16 terms and P, the worst margin of each
     requirement over the ICs, the fraction of ICs passing every requirement, and whether
     any rollout diverged.
@@ -160,9 +232,18 @@ def make_objective(bundle: ModelBundle, space: GainSpace, options: TuneOptions) 
     s = bundle.scenario
     duration = s.simulation.duration if options.duration is None else options.duration
 
+    cvar(jnp.zeros(1), alpha)  # refuses a bad alpha now, by name
+
     def one_ic(gains: Gains, ic: TargetInitialState):
-        acc, state = simulate(bundle, gains, ic, duration=duration,
-                              chunk_steps=options.chunk_steps, checkpoint=options.checkpoint)
+        if differentiated_s is None:
+            acc, state = simulate(bundle, gains, ic, duration=duration,
+                                  chunk_steps=options.chunk_steps,
+                                  checkpoint=options.checkpoint)
+        else:
+            acc, state = simulate_truncated(bundle, gains, ic, duration=duration,
+                                            differentiated_s=differentiated_s,
+                                            chunk_steps=options.chunk_steps,
+                                            checkpoint=options.checkpoint)
         J, terms = cost_eq15(acc, s, duration)
         margins = requirement_margins(acc, s, duration)
         m = jnp.stack([margins[r] for r in REQUIREMENTS])
@@ -172,7 +253,7 @@ def make_objective(bundle: ModelBundle, space: GainSpace, options: TuneOptions) 
     def objective(params, fixed: Gains, ics: TargetInitialState):
         gains = space.decode(params, fixed)
         J, terms, penalty, m, diverged = jax.vmap(one_ic, in_axes=(None, 0))(gains, ics)
-        loss = jnp.mean(J + penalty)
+        loss = cvar(J + penalty, alpha)
         aux = {"J": jnp.mean(J), "terms": jnp.mean(terms, 0), "penalty": jnp.mean(penalty),
                "margins": jnp.min(m, 0), "pass_fraction": jnp.mean(jnp.all(m >= 0, -1)),
                "diverged": jnp.any(diverged)}

@@ -130,13 +130,16 @@ class Tuner:
     """
 
     def __init__(self, bundle: ModelBundle, options: TuneOptions = TuneOptions(), *,
-                 dtype=None):
+                 dtype=None, alpha: float = 1.0, differentiated_s: float | None = None):
         self.bundle = bundle
         self.options = options
         self.dtype = dtype or jnp.result_type(float)
         self.space = GainSpace(bundle.scenario.arms.n_arms, options.per_arm,
                                options.tune_base_pd)
-        self.objective = make_objective(bundle, self.space, options)
+        # alpha: CVaR level over the ICs (1: their mean); differentiated_s: truncated
+        # gradients (`objective.make_objective`).
+        self.objective = make_objective(bundle, self.space, options, alpha=alpha,
+                                        differentiated_s=differentiated_s)
         self.optimizer = make_optimizer(options)
         self._step = jax.jit(make_step(self.objective, self.optimizer, options.gradient))
         self._compiled = {}
@@ -173,8 +176,12 @@ class Tuner:
         return jax.device_get(metrics)
 
     def run(self, starts: Gains, ics: TargetInitialState,
-            progress: Callable[[int, dict], None] | None = None) -> TuneResult:
-        """Tunes every start for `options.iterations` gradient evaluations.
+            progress: Callable[[int, dict], None] | None = None, *,
+            budget_s: float | None = None, clock: Callable[[], float] = time.perf_counter
+            ) -> TuneResult:
+        """Tunes every start for `options.iterations` gradient evaluations, or fewer
+        with a wall-time budget: no iteration starts that the last one's time says would
+        end past `budget_s` seconds of iterations (compilation not counted).
 
         progress(iteration, metrics) is called on the host after each evaluation.
         """
@@ -197,10 +204,13 @@ class Tuner:
         iteration_s = []
         for k in range(K):
             flat = self.space.flatten(jax.device_get(params))
-            t0 = time.perf_counter()
+            if budget_s is not None and iteration_s and (
+                    sum(iteration_s) + iteration_s[-1] > budget_s):
+                break
+            t0 = clock()
             params, opt_state, m = step(params, opt_state, starts, ics, jnp.asarray(live))
             m = jax.device_get(m)
-            iteration_s.append(time.perf_counter() - t0)
+            iteration_s.append(clock() - t0)
             grads = self.space.flatten(m["grads"])
             for i in np.flatnonzero(live):
                 h["params"][k, i] = flat[i]

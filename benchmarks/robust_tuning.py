@@ -1,0 +1,284 @@
+"""Robust tuning over the capture envelope: random search, CMA-ES, gradient descent and a
+hybrid, each given the same wall-time budget on one device.
+
+    python benchmarks/robust_tuning.py --out benchmarks/results              # GPU scale
+    python benchmarks/robust_tuning.py --duration 2 --verdict-duration 2 --budget-s 40 \\
+        --population 6 --starts 2 --ics samples:3 --tag cpu-scale           # CPU scale
+
+Objective, the same for every method: the CVaR at level --alpha (1: the mean) over a set
+of target initial states (--ics: "table3", the 30 cells of Table 3's layout, or
+"samples:N", N states drawn over its ranges) of Eq. 15's J plus the tuner's Section 4.1
+penalties, actuator limits on, smooth saturation (`diffcapture.PopulationEvaluator`, the
+`Tuner`'s objective with `alpha`). Search spaces (--spaces): "impedance" (six gains shared
+by the arms), "impedance+pd" (and the four base PD gains) and "per-arm+pd" (six gains per
+arm and the base PD gains), all in log-gain coordinates inside `diffcapture.space_box`.
+
+Methods (--methods), each stopped at --budget-s seconds of wall time after compilation
+(no step starts that the last step's time says would end past it):
+- random search: draws of --population log-uniform sets, one batched rollout each;
+- CMA-ES (evosax, `pip install .[search]`): one generation of --population = one
+  batched rollout; skipped with a message when evosax is not installed;
+- gradient: Adam on --starts random starts, all starts x initial states in one
+  forward-mode batch, gradients truncated after --differentiated-s seconds if given;
+- hybrid: random search for --hybrid-fraction of the budget, then the gradient from its
+  --starts best sets for the rest.
+
+Every method's best set is then judged on the 30 Table 3-layout cells with the
+actuators' physical clip over --verdict-duration seconds (default the scenario's 60 s).
+--check-truncation also measures, at the gradient's random starts, the cosine between
+the truncated and the full gradient and whether a step along the truncated one lowers the
+objective. Output: robust_tuning-<device>-<date>[-<tag>].json and .png under --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+METHODS = ("random search", "CMA-ES", "gradient", "hybrid")
+
+
+def _args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spaces", default="impedance,impedance+pd,per-arm+pd")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--budget-s", type=float, default=25.0,
+                    help="wall time after compilation given to every method")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="simulated seconds of the objective (default: the scenario's)")
+    ap.add_argument("--verdict-duration", type=float, default=None,
+                    help="simulated seconds of the Table 3 verdicts (default: the scenario's)")
+    ap.add_argument("--ics", default="table3", help='"table3" or "samples:N"')
+    ap.add_argument("--alpha", type=float, default=0.25, help="CVaR level over the ICs")
+    ap.add_argument("--population", type=int, default=32)
+    ap.add_argument("--starts", type=int, default=12)
+    ap.add_argument("--lr", type=float, default=0.1, help="Adam's step in log-gain space")
+    ap.add_argument("--differentiated-s", type=float, default=None)
+    ap.add_argument("--chunk-steps", type=int, default=None,
+                    help="steps per checkpointed chunk of the gradient's rollout (the "
+                         "granularity of --differentiated-s; default: the scenario's)")
+    ap.add_argument("--hybrid-fraction", type=float, default=0.3)
+    ap.add_argument("--check-truncation", action="store_true")
+    ap.add_argument("--float64", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tag", default="")
+    ap.add_argument("--out", default="benchmarks/results")
+    args = ap.parse_args(argv)
+    checks = [("--budget-s", args.budget_s > 0, "a number of seconds > 0"),
+              ("--alpha", 0 < args.alpha <= 1, "0 < alpha <= 1"),
+              ("--population", args.population >= 2, "an integer >= 2"),
+              ("--starts", args.starts >= 1, "an integer >= 1"),
+              ("--hybrid-fraction", 0 < args.hybrid_fraction < 1, "0 < f < 1"),
+              ("--ics", args.ics == "table3" or (args.ics.startswith("samples:") and
+                                                args.ics[8:].isdigit() and int(args.ics[8:]) > 0),
+               '"table3" or "samples:N" with N >= 1')]
+    for name, ok, allowed in checks:
+        if not ok:
+            ap.exit(2, f"{name}: {getattr(args, name[2:].replace('-', '_'))!r} is out of "
+                       f"range: allowed {allowed}\n")
+    return args
+
+
+def _ics(text: str, scenario):
+    from diffcapture import ic_samples, table3_layout, target_states
+
+    if text == "table3":
+        return target_states(*table3_layout().states())
+    return ic_samples(int(text.split(":")[1]), seed=1, dtype=np.float64)
+
+
+def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: str,
+                   offset=None):
+    """The Tuner's run from flat starts (S, P), as a SearchTrace continuing `offset`."""
+    from diffcapture import SearchTrace, gains_of
+
+    trace = SearchTrace(method)
+    t0, r0 = 0.0, 0
+    if offset is not None:
+        trace.wall_s, trace.rollouts, trace.best = (list(offset.wall_s),
+                                                    list(offset.rollouts), list(offset.best))
+        trace.best_params = offset.best_params
+        t0, r0 = offset.wall_s[-1], offset.rollouts[-1]
+    res = tuner.run(gains_of(ev.space, params, ev.fixed), ics, budget_s=budget_s - t0)
+    h = res.history
+    elapsed = t0
+    per_iter = params.shape[0] * ev.n_ics
+    for k, dt in enumerate(res.iteration_s):
+        elapsed += dt
+        loss = np.where(h["finite"][k], h["loss"][k], np.inf)
+        flat = h["params"][k]
+        trace.record(elapsed, r0 + per_iter * (k + 1), loss, flat)
+    trace.compile_s = res.compile_s
+    return trace
+
+
+def truncation_check(bundle, options, ev, params, ics, alpha, t_d):
+    """Cosine of the truncated and the full forward-mode gradient at each start, and the
+    objective after a step of 0.05 (log-gain) along each normalised negative gradient."""
+    import jax
+
+    from diffcapture import Tuner, gains_of
+
+    out = {"differentiated_s": t_d}
+    gains = gains_of(ev.space, params, ev.fixed)
+    grads, secs = {}, {}
+    for name, td in (("full", None), ("truncated", t_d)):
+        tuner = Tuner(bundle, options, alpha=alpha, differentiated_s=td)
+        tuner.evaluate(gains, ics)  # compiles
+        t0 = time.perf_counter()
+        m = tuner.evaluate(gains, ics)
+        secs[name] = time.perf_counter() - t0
+        grads[name] = tuner.space.flatten(jax.device_get(m["grads"]))
+        out["loss"] = np.asarray(m["loss"]).tolist()
+    g, gt = grads["full"], grads["truncated"]
+    cos = (g * gt).sum(1) / (np.linalg.norm(g, axis=1) * np.linalg.norm(gt, axis=1))
+    out["cosine"] = cos.tolist()
+    out["iteration_s"] = secs
+    for name, d in grads.items():
+        step = params - 0.05 * d / np.linalg.norm(d, axis=1, keepdims=True)
+        out[f"loss_after_step_{name}"] = ev(step)["loss"].tolist()
+    return out
+
+
+def main(argv=None) -> dict:
+    args = _args(argv)
+    if args.float64:
+        os.environ["JAX_ENABLE_X64"] = "1"
+    import jax
+    import jax.numpy as jnp
+
+    from diffcapture import (PopulationEvaluator, Scenario, TuneOptions, Tuner,
+                             build_model, cma_es, gains_of, gains_row,
+                             make_gains, random_params, random_search, search_space,
+                             SEARCH_SPACES, table3_layout, table3_pass_counts)
+
+    spaces = [s for s in args.spaces.split(",") if s]
+    methods = [m for m in args.methods.split(",") if m]
+    for flag, given, allowed in (("--spaces", spaces, SEARCH_SPACES),
+                                 ("--methods", methods, METHODS)):
+        for g in given:
+            if g not in allowed:
+                raise SystemExit(f"{flag}: {g!r} is not one of {', '.join(allowed)}")
+    if "CMA-ES" in methods:
+        try:
+            import evosax  # noqa: F401
+        except ImportError:
+            print("CMA-ES skipped: evosax is not installed (pip install .[search])")
+            methods.remove("CMA-ES")
+
+    scenario = Scenario()
+    bundle = build_model(scenario)
+    dev = jax.devices()[0]
+    dtype = str(np.dtype(jnp.result_type(float)))
+    ics = _ics(args.ics, scenario)
+    n_ics = int(ics.vx.shape[0])
+    entries, checks = [], {}
+    for space_name in spaces:
+        per_arm, pd = SEARCH_SPACES[space_name]
+        space = search_space(space_name, scenario.arms.n_arms)
+        options = TuneOptions(learning_rate=args.lr, duration=args.duration,
+                              gradient="forward", per_arm=per_arm, tune_base_pd=pd,
+                              iterations=100000, schedule="constant",
+                              chunk_steps=args.chunk_steps)
+        ev = PopulationEvaluator(scenario, space, options, ics, alpha=args.alpha)
+        # Compile the forward rollout of a population x ICs batch and the host-side
+        # scoring: one untimed evaluation, counted as compilation.
+        t0 = time.perf_counter()
+        ev(random_params(space, args.population, args.seed + 999))
+        forward_compile_s = time.perf_counter() - t0
+        starts = random_params(space, args.starts, args.seed + 1000)
+        tuner = None
+        if {"gradient", "hybrid"} & set(methods):
+            tuner = Tuner(bundle, options, alpha=args.alpha,
+                          differentiated_s=args.differentiated_s)
+            t0 = time.perf_counter()
+            tuner.evaluate(gains_of(space, starts, ev.fixed), ics)  # compiles the step
+            grad_compile_s = time.perf_counter() - t0
+        for method in methods:
+            print(f"{space_name}: {method}, budget {args.budget_s} s", flush=True)
+            if method == "random search":
+                tr = random_search(ev, args.budget_s, args.population, seed=args.seed)
+            elif method == "CMA-ES":
+                tr = cma_es(ev, args.budget_s, args.population, seed=args.seed)
+            elif method == "gradient":
+                tr = gradient_trace(tuner, ev, starts, ics, args.budget_s, method)
+            else:
+                pre = random_search(ev, args.hybrid_fraction * args.budget_s,
+                                    args.population, seed=args.seed + 77,
+                                    keep_top=args.starts)
+                best = np.stack([p for _, p in pre.top])
+                if len(best) < args.starts:  # fewer draws than starts: pad with random sets
+                    best = np.concatenate([best, starts[len(best):]])
+                tr = gradient_trace(tuner, ev, best, ics, args.budget_s, method, offset=pre)
+            compile_s = forward_compile_s + (grad_compile_s if method in ("gradient", "hybrid")
+                                             else 0.0)
+            entries.append({"space": space_name, "method": method, "wall_s": tr.wall_s[-1],
+                            "rollouts": tr.rollouts[-1], "best_objective": tr.best[-1],
+                            "steps": len(tr.wall_s), "compile_s": compile_s,
+                            "over_budget": tr.wall_s[-1] > args.budget_s,
+                            "best_params": tr.best_params.tolist(),
+                            "trace": {"wall_s": tr.wall_s, "rollouts": tr.rollouts,
+                                      "best": tr.best}})
+            print(json.dumps({k: v for k, v in entries[-1].items()
+                              if k not in ("trace", "best_params")}), flush=True)
+        if args.check_truncation and args.differentiated_s is not None:
+            checks[space_name] = truncation_check(bundle, options, ev, starts, ics,
+                                                  args.alpha, args.differentiated_s)
+            print(json.dumps({space_name: checks[space_name]}), flush=True)
+
+    # Verdicts: every best set and the scenario default on the 30 Table 3 cells, clip.
+    sets = []
+    for e in entries:
+        sp = search_space(e["space"], scenario.arms.n_arms)
+        sets.append(gains_of(sp, np.array([e["best_params"]]), make_gains(scenario)))
+    default = jax.device_get(jax.tree_util.tree_map(lambda x: np.asarray(x)[None],
+                                                    make_gains(scenario)))
+    all_sets = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *sets, default)
+    t0 = time.perf_counter()
+    counts = table3_pass_counts(scenario, all_sets, table3_layout(),
+                                duration=args.verdict_duration)
+    verdict_s = time.perf_counter() - t0
+    for i, e in enumerate(entries):
+        e["table3_pass_count"] = int(counts[i])
+        e["best_gains"] = gains_row(all_sets, i)
+        e["montecarlo_success"] = None
+    result = {
+        "benchmark": "robust tuning at equal wall time", "device": dev.device_kind,
+        "platform": dev.platform, "scale": "CPU" if dev.platform == "cpu" else "GPU",
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+        "jax": jax.__version__, "dtype": dtype, "objective": {
+            "aggregate": f"CVaR alpha={args.alpha}", "ics": args.ics, "n_ics": n_ics,
+            "duration_s": args.duration or scenario.simulation.duration,
+            "saturation": "smooth", "actuator_limits": "on"},
+        "verdict": {"layout": "Table 3 (30 cells)", "saturation": "clip",
+                    "duration_s": args.verdict_duration or scenario.simulation.duration,
+                    "wall_s": verdict_s,
+                    "scenario_default_pass_count": int(counts[-1])},
+        "budget_s": args.budget_s, "methods": entries, "truncation_check": checks,
+        "args": vars(args)}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"robust_tuning-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
+    stem += f"-{args.tag}" if args.tag else ""
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
+    from diffcapture import plot_search_traces
+
+    plot_search_traces(entries, out / f"{stem}.png", args.budget_s,
+                       title=f"Robust tuning at equal wall time ({dev.device_kind}, "
+                             f"{result['scale']} scale, CVaR {args.alpha} over {n_ics} "
+                             "initial states)")
+    for e in entries:
+        print(f"{e['space']:>13} {e['method']:>14}: best {e['best_objective']:.5g} in "
+              f"{e['wall_s']:.1f} s, {e['rollouts']} rollouts, Table 3 "
+              f"{e['table3_pass_count']}/30")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+"""Searches at equal wall time: best objective so far against wall time, every method of
+every search space on one axis."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after the non-interactive backend)
+import numpy as np  # noqa: E402
+
+_MARKERS = {"random search": "s", "CMA-ES": "^", "gradient": "o", "hybrid": "D"}
+
+
+def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | None = None,
+                       title: str = "Robust tuning at equal wall time") -> None:
+    """One line per entry of `methods` (each with "space", "method" and a "trace" of
+    wall_s and best lists): the best objective so far against wall time after
+    compilation; colour = search space, marker = method; the budget as a vertical line."""
+    fig, ax = plt.subplots(figsize=(8, 5))
+    spaces = sorted({m["space"] for m in methods})
+    colours = dict(zip(spaces, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    for m in methods:
+        t, y = np.asarray(m["trace"]["wall_s"], float), np.asarray(m["trace"]["best"], float)
+        ok = np.isfinite(y) & (np.abs(y) < 1e30)
+        if not ok.any():
+            continue
+        ax.step(t[ok], y[ok], where="post", color=colours[m["space"]],
+                marker=_MARKERS.get(m["method"], "."), ms=4, lw=1.3,
+                label=f"{m['space']}: {m['method']}")
+    if budget_s is not None:
+        ax.axvline(budget_s, color="k", ls=":", lw=1, label="budget")
+    ax.set_yscale("log")
+    ax.set_xlabel("wall time after compilation (s)")
+    ax.set_ylabel("best objective so far (CVaR of J + penalty)")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,264 @@
+"""Searches over gain sets that widen the capture envelope, on one objective and one
+batched evaluator: random search, CMA-ES (evosax, an optional dependency) and gradient
+descent (`tune.Tuner`), each run to the same wall-time budget.
+
+The objective of a gain set is the tuner's (Eq. 15's J plus the Section 4.1 penalties,
+actuator limits on, smooth saturation) aggregated over a set of target initial states by
+`objective.cvar` (alpha = 1: the mean). A search works in a `GainSpace`'s flat log-gain
+coordinates, inside the box of `space_box` (log-uniform over Table 2's family ranges, the
+rotational gains 10x the translational ones, as in Table 2). Every forward evaluation of a
+population x initial states goes through `batch.run_batch` as one batch, so each
+generation of CMA-ES or each draw of random search is one batched rollout.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from diffcapture.batch import run_batch
+from diffcapture.conditions import TargetInitialState, target_states
+from diffcapture.control import BASE_PD_FIELDS, IMPEDANCE_FIELDS, Gains, make_gains
+from diffcapture.cost import cost_eq15
+from diffcapture.evaluation import evaluate
+from diffcapture.objective import GainSpace, cvar, requirement_penalty
+from diffcapture.requirements import REQUIREMENTS, requirement_margins
+from diffcapture.scenario import Scenario
+from diffcapture.tune_options import TuneOptions
+
+# The three search spaces: (per_arm, tune_base_pd).
+SEARCH_SPACES = {"impedance": (False, False), "impedance+pd": (False, True),
+                 "per-arm+pd": (True, True)}
+
+# Each gain's range (SI): Table 2's family (m_T 2.5-200, c/m 50-100, k/m 0.05-1.5,
+# rotational 10x translational) as independent bounds, and the base PD box
+# (K_p 1-200 s^-2, K_d 1-40 s^-1).
+GAIN_BOX = {"m_T": (2.5, 200.0), "c_T": (125.0, 20000.0), "k_T": (0.125, 300.0),
+            "m_R": (25.0, 2000.0), "c_R": (1250.0, 200000.0), "k_R": (1.25, 3000.0),
+            "kp_T": (1.0, 200.0), "kp_R": (1.0, 200.0), "kd_T": (1.0, 40.0),
+            "kd_R": (1.0, 40.0)}
+
+
+def search_space(name: str, n_arms: int) -> GainSpace:
+    """The GainSpace of one of SEARCH_SPACES."""
+    per_arm, pd = SEARCH_SPACES[name]
+    return GainSpace(n_arms, per_arm=per_arm, tune_base_pd=pd)
+
+
+def space_box(space: GainSpace) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high), each (P,), of the flat log-gain coordinates, in `space.names` order."""
+    names = [n.split("_arm")[0] for n in space.names]
+    lo = np.log([GAIN_BOX[n][0] for n in names])
+    hi = np.log([GAIN_BOX[n][1] for n in names])
+    return lo, hi
+
+
+def random_params(space: GainSpace, n: int, seed: int) -> np.ndarray:
+    """(n, P) flat log gains, uniform in `space_box` (log-uniform gains)."""
+    lo, hi = space_box(space)
+    return np.random.default_rng(seed).uniform(lo, hi, (n, lo.size))
+
+
+def gains_of(space: GainSpace, flat: np.ndarray, fixed: Gains) -> Gains:
+    """The numpy Gains batch (n, ...) of flat log gains (n, P); untuned gains from
+    `fixed` (one unbatched set)."""
+    flat = np.asarray(flat, np.float64)
+    decode = jax.vmap(lambda x: space.decode(_unflatten_jnp(space, x), fixed))
+    with jax.default_device(jax.devices("cpu")[0]):
+        return jax.device_get(decode(jnp.asarray(flat)))
+
+
+def _unflatten_jnp(space: GainSpace, x):
+    n_imp = 6 * (space.n_arms if space.per_arm else 1)
+    imp = x[:n_imp]
+    params = {"log_impedance": imp.reshape(space.n_arms, 6) if space.per_arm else imp}
+    if space.tune_base_pd:
+        params["log_base_pd"] = x[n_imp:]
+    return params
+
+
+def gains_row(gains: Gains, i: int = 0) -> dict[str, float]:
+    """Element i of a Gains batch as a flat row for `gains_io.gains_batch` (arm 1's
+    impedance when the arms differ), plus per-arm columns `<field>_arm<k>`."""
+    row = {}
+    for f in IMPEDANCE_FIELDS:
+        per = np.asarray(getattr(gains.impedance, f))[i]
+        row[f] = float(per[0])
+        row.update({f"{f}_arm{k + 1}": float(v) for k, v in enumerate(per)})
+    row.update({f: float(np.asarray(getattr(gains.base_pd, f))[i]) for f in BASE_PD_FIELDS})
+    return row
+
+
+class PopulationEvaluator:
+    """The robust objective of many gain sets, forward only: each set on every target
+    initial state, all in one `run_batch` (smooth saturation, the tuner's), scored on the
+    host as `objective.make_objective` scores them."""
+
+    def __init__(self, scenario: Scenario, space: GainSpace, options: TuneOptions,
+                 ics: TargetInitialState, *, alpha: float = 1.0, max_batch: int | None = None,
+                 fixed: Gains | None = None):
+        self.scenario, self.space, self.options, self.alpha = scenario, space, options, alpha
+        self.duration = float(scenario.simulation.duration if options.duration is None
+                              else options.duration)
+        self.ics = jax.tree_util.tree_map(lambda x: np.atleast_1d(np.asarray(x, float)), ics)
+        self.n_ics = int(self.ics.vx.shape[0])
+        self.max_batch = max_batch
+        self.fixed = fixed if fixed is not None else make_gains(scenario)
+        self.rollouts = 0
+
+    def __call__(self, flat: np.ndarray) -> dict[str, np.ndarray]:
+        """loss (n,): CVaR of J + P over the ICs; per_ic (n, N); pass_fraction (n,)."""
+        n, N = len(flat), self.n_ics
+        gains = gains_of(self.space, flat, self.fixed)
+        gains = jax.tree_util.tree_map(lambda x: np.repeat(x, N, axis=0), gains)
+        ics = jax.tree_util.tree_map(lambda x: np.tile(x, n), self.ics)
+        run = run_batch(self.scenario, gains, ics, duration=self.duration,
+                        max_batch=self.max_batch, saturation="smooth")
+        self.rollouts += n * N
+        loss, passed = self.score(run.result)
+        loss = np.where(np.isfinite(loss), loss, np.inf).reshape(n, N)
+        agg = np.asarray(cvar(jnp.asarray(loss), self.alpha))
+        return {"loss": np.where(np.isnan(agg), np.inf, agg), "per_ic": loss,
+                "pass_fraction": passed.reshape(n, N).mean(1)}
+
+    def score(self, result) -> tuple[np.ndarray, np.ndarray]:
+        """(J + P, passes every requirement) of every rollout of a result."""
+        acc = result.accumulators_tree()
+        J, _ = cost_eq15(acc, self.scenario, self.duration)
+        margins = requirement_margins(acc, self.scenario, self.duration)
+        m = jnp.stack([margins[r] for r in REQUIREMENTS], -1)
+        penalty = jax.vmap(lambda mi, ei: requirement_penalty(
+            mi, ei, self.duration, self.options))(m, jnp.asarray(acc.excess))
+        bad = np.asarray(result.diverged, bool)
+        loss = np.where(bad, np.inf, np.asarray(J + penalty, float))
+        return loss, np.asarray(jnp.all(m >= 0, -1)) & ~bad
+
+
+@dataclass
+class SearchTrace:
+    """Best objective so far after each step of a search: wall_s (cumulative, after
+    compilation), rollouts (cumulative), best; and the best flat parameters."""
+
+    method: str
+    wall_s: list[float] = field(default_factory=list)
+    rollouts: list[int] = field(default_factory=list)
+    best: list[float] = field(default_factory=list)
+    best_params: np.ndarray | None = None
+    compile_s: float = 0.0
+    keep_top: int = 0
+    top: list[tuple[float, np.ndarray]] = field(default_factory=list)
+
+    def record(self, wall_s: float, rollouts: int, losses: np.ndarray, params: np.ndarray):
+        """Adds one step's losses (n,) of params (n, P)."""
+        if self.keep_top:
+            self.top = sorted(self.top + [(float(v), np.array(p)) for v, p in
+                                          zip(losses, params)], key=lambda t: t[0])
+            self.top = self.top[:self.keep_top]
+        i = int(np.argmin(losses))
+        if not self.best or losses[i] < self.best[-1]:
+            self.best_params = np.array(params[i])
+        self.best.append(float(min(losses[i], self.best[-1] if self.best else math.inf)))
+        self.wall_s.append(float(wall_s))
+        self.rollouts.append(int(rollouts))
+
+
+def run_to_budget(step: Callable[[int], tuple[int, np.ndarray, np.ndarray]],
+                  budget_s: float, trace: SearchTrace, *,
+                  clock: Callable[[], float] = time.perf_counter,
+                  offset_s: float = 0.0, offset_rollouts: int = 0) -> SearchTrace:
+    """Calls step(k) -> (rollouts, losses, params) until the budget: no step starts that
+    the last step's time says would end past `budget_s` (the first always runs)."""
+    elapsed, rollouts, last, k = offset_s, offset_rollouts, 0.0, 0
+    while k == 0 or elapsed + last <= budget_s:
+        t0 = clock()
+        n, losses, params = step(k)
+        last = clock() - t0
+        elapsed += last
+        rollouts += n
+        trace.record(elapsed, rollouts, losses, params)
+        k += 1
+    return trace
+
+
+def random_search(evaluate: PopulationEvaluator, budget_s: float, population: int,
+                  seed: int = 0, keep_top: int = 0, **kw) -> SearchTrace:
+    """Draws of `population` log-uniform sets, one batch each, until the budget; the
+    trace keeps the `keep_top` best sets (a hybrid's starts)."""
+    trace = SearchTrace("random search", keep_top=keep_top)
+
+    def step(k):
+        params = random_params(evaluate.space, population, seed + k)
+        return population * evaluate.n_ics, evaluate(params)["loss"], params
+
+    return run_to_budget(step, budget_s, trace, **kw)
+
+
+def cma_es(evaluate: PopulationEvaluator, budget_s: float, population: int,
+           seed: int = 0, sigma: float = 0.25, **kw) -> SearchTrace:
+    """evosax's CMA-ES in the space's box scaled to [0, 1]^P (start at its centre, step
+    `sigma`), one generation = one batched evaluation, until the budget. Candidates are
+    clipped to the box before evaluation. Needs the optional `evosax` package."""
+    from evosax.algorithms import CMA_ES
+
+    lo, hi = space_box(evaluate.space)
+    es = CMA_ES(population_size=population, solution=jnp.zeros(lo.size))
+    params = es.default_params.replace(std_init=jnp.asarray(sigma))
+    key = jax.random.key(seed)
+    key, sub = jax.random.split(key)
+    state = [es.init(sub, jnp.full(lo.size, 0.5), params)]
+    trace = SearchTrace("CMA-ES")
+
+    def step(k):
+        nonlocal key
+        key, ask_key, tell_key = jax.random.split(key, 3)
+        z, st = es.ask(ask_key, state[0], params)
+        z = np.clip(np.asarray(z, float), 0.0, 1.0)
+        flat = lo + z * (hi - lo)
+        losses = evaluate(flat)["loss"]
+        fitness = jnp.asarray(np.where(np.isfinite(losses), losses, 1e30))
+        state[0], _ = es.tell(tell_key, jnp.asarray(z, st.mean.dtype), fitness, st, params)
+        return population * evaluate.n_ics, losses, flat
+
+    return run_to_budget(step, budget_s, trace, **kw)
+
+
+def table3_pass_counts(scenario: Scenario, gains: Gains, layout, *,
+                      duration: float | None = None, max_batch: int | None = None
+                      ) -> np.ndarray:
+    """(n,) cells of the layout that pass every requirement, for each set of a Gains
+    batch (per-arm sets allowed), with the actuators' physical clip: the batch of
+    `sweep.run_applicability` (set-major, layout order), in one `run_batch`."""
+    d, s, r = layout.states()
+    n, m = int(np.asarray(gains.base_pd.kp_T).shape[0]), len(d)
+    rep = jax.tree_util.tree_map(lambda x: np.repeat(np.asarray(x), m, axis=0), gains)
+    ics = target_states(np.tile(d, n), np.tile(s, n), np.tile(r, n))
+    run = run_batch(scenario, rep, ics, duration=duration, max_batch=max_batch)
+    passed = evaluate(run.result, scenario).passed
+    return np.asarray(passed).reshape(n, m).sum(1)
+
+
+def cma_generation(evaluate: PopulationEvaluator, population: int, seed: int = 0,
+                   sigma: float = 0.25) -> dict:
+    """One ask-evaluate-tell generation (for tests and probes): the candidates (n, P),
+    their losses and the updated mean in box coordinates."""
+    from evosax.algorithms import CMA_ES
+
+    lo, hi = space_box(evaluate.space)
+    es = CMA_ES(population_size=population, solution=jnp.zeros(lo.size))
+    params = es.default_params.replace(std_init=jnp.asarray(sigma))
+    k0, k1, k2 = jax.random.split(jax.random.key(seed), 3)
+    state = es.init(k0, jnp.full(lo.size, 0.5), params)
+    z, state = es.ask(k1, state, params)
+    z = np.clip(np.asarray(z, float), 0.0, 1.0)
+    losses = evaluate(lo + z * (hi - lo))["loss"]
+    state, _ = es.tell(k2, jnp.asarray(z, state.mean.dtype),
+                       jnp.asarray(np.where(np.isfinite(losses), losses, 1e30)), state,
+                       params)
+    return {"params": lo + z * (hi - lo), "loss": losses,
+            "mean": lo + np.asarray(state.mean) * (hi - lo)}

@@ -1,0 +1,176 @@
+"""Robust tuning: the CVaR aggregate, the search boxes and seeds, equal-budget stopping,
+truncated gradients, one CMA-ES generation through the batched evaluator, and the
+benchmark's JSON on a tiny run."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from diffcapture.conditions import ic_samples
+from diffcapture.control import make_gains
+from diffcapture.errors import ScenarioError
+from diffcapture.objective import cvar, simulate_truncated
+from diffcapture.rollout import simulate
+from diffcapture.search import (PopulationEvaluator, SearchTrace, random_params,
+                                run_to_budget, search_space, space_box)
+from diffcapture.tune_options import TuneOptions
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+
+# A few float64 operations on values of order 1: rounding stays within a few ulp.
+EXACT = 8 * np.finfo(np.float64).eps
+TINY = 0.02  # s: 10 steps at 2 ms, enough to exercise every stage of the evaluator
+
+
+@pytest.mark.parametrize("alpha, expected", [
+    (1.0, 2.5), (0.5, 3.5), (0.25, 4.0), (0.375, (4.0 + 0.5 * 3.0) / 1.5),
+    (0.1, 4.0)])
+def test_cvar_on_constructed_values(alpha, expected):
+    values = jnp.asarray([3.0, 1.0, 4.0, 2.0])  # unsorted on purpose
+    assert abs(float(cvar(values, alpha)) - expected) <= EXACT * expected
+
+
+def test_cvar_batches_over_leading_axes_and_refuses_bad_alpha():
+    v = jnp.asarray([[1.0, 5.0], [7.0, 3.0]])
+    np.testing.assert_allclose(np.asarray(cvar(v, 0.5)), [5.0, 7.0], rtol=EXACT)
+    for bad in (0.0, 1.5, -0.1):
+        with pytest.raises(ScenarioError, match="alpha"):
+            cvar(v, bad)
+
+
+@pytest.mark.parametrize("name, n_params", [("impedance", 6), ("impedance+pd", 10),
+                                            ("per-arm+pd", 16)])
+def test_random_search_box_and_seed(name, n_params):
+    space = search_space(name, 2)
+    lo, hi = space_box(space)
+    assert lo.shape == (n_params,) and np.all(hi > lo)
+    x = random_params(space, 4000, seed=3)
+    assert x.shape == (4000, n_params)
+    assert np.all(x >= lo) and np.all(x <= hi)
+    np.testing.assert_array_equal(x, random_params(space, 4000, seed=3))
+    assert not np.array_equal(x, random_params(space, 4000, seed=4))
+    # Log-uniform: the fraction in the lower half of each log range is 0.5 with a
+    # standard error of 0.5 / sqrt(4000) = 0.0079; 5 standard errors allowed.
+    lower = ((x - lo) / (hi - lo) < 0.5).mean(0)
+    assert np.all(np.abs(lower - 0.5) < 5 * 0.5 / np.sqrt(4000))
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.mark.parametrize("budget, expected_steps", [(3.5, 3), (3.0, 3), (0.5, 1)])
+def test_run_to_budget_stops_before_passing_the_budget(budget, expected_steps):
+    clock = FakeClock()
+    losses = iter([5.0, 7.0, 2.0, 3.0, 1.0, 0.5])
+
+    def step(k):
+        clock.t += 1.0  # every step costs one second
+        v = next(losses)
+        return 4, np.array([v]), np.array([[float(k)]])
+
+    tr = run_to_budget(step, budget, SearchTrace("test"), clock=clock)
+    assert len(tr.wall_s) == expected_steps
+    assert tr.wall_s == [1.0 * (k + 1) for k in range(expected_steps)]
+    assert tr.rollouts == [4 * (k + 1) for k in range(expected_steps)]
+    # best so far is monotone and remembers its parameters
+    assert tr.best == list(np.minimum.accumulate([5.0, 7.0, 2.0][:expected_steps]))
+    assert tr.best_params[0] == (2.0 if expected_steps >= 3 else 0.0)
+
+
+@pytest.fixture(scope="module")
+def evaluator(scenario):
+    ics = ic_samples(2, seed=0, dtype=np.float64)
+    return PopulationEvaluator(scenario, search_space("impedance+pd", 2),
+                               TuneOptions(duration=TINY), ics, alpha=0.5)
+
+
+def test_evaluator_scores_every_set_on_every_state(evaluator):
+    params = random_params(evaluator.space, 3, seed=0)
+    out = evaluator(params)
+    assert out["per_ic"].shape == (3, 2) and out["loss"].shape == (3,)
+    # alpha = 0.5 of two states: the worse of the two
+    np.testing.assert_allclose(out["loss"], out["per_ic"].max(1), rtol=EXACT)
+    assert evaluator.rollouts == 6
+
+
+def test_one_cma_es_generation_through_the_evaluator(evaluator):
+    pytest.importorskip("evosax")
+    from diffcapture.search import cma_generation
+
+    g = cma_generation(evaluator, population=4, seed=0)
+    lo, hi = space_box(evaluator.space)
+    assert g["params"].shape == (4, 10)
+    assert np.all(g["params"] >= lo) and np.all(g["params"] <= hi)
+    assert np.all(np.isfinite(g["loss"]))
+    # The generation's scores are the evaluator's own, rollout for rollout.
+    np.testing.assert_array_equal(g["loss"], evaluator(g["params"])["loss"])
+    # CMA-ES moves its mean towards the better half: closer to the best candidate than
+    # the start (the box centre) was.
+    best = g["params"][np.argmin(g["loss"])]
+    centre = (lo + hi) / 2
+    assert np.linalg.norm(g["mean"] - best) < np.linalg.norm(centre - best)
+
+
+def test_truncated_rollout_has_the_full_primal_and_gradient_without_truncation(
+        bundle, scenario):
+    gains = make_gains(scenario)
+    ic = jax.tree_util.tree_map(lambda x: x[0], ic_samples(1, seed=2, dtype=jnp.float64))
+
+    def loss(scale, td):
+        g = jax.tree_util.tree_map(lambda x: x * scale, gains)
+        if td is None:
+            acc, _ = simulate(bundle, g, ic, duration=TINY, chunk_steps=5)
+        else:
+            acc, _ = simulate_truncated(bundle, g, ic, duration=TINY, differentiated_s=td,
+                                        chunk_steps=5)
+        return acc.excess.sum() + acc.time_over.sum()
+
+    one = jnp.asarray(1.0)
+    full = jax.jvp(lambda s: loss(s, None), (one,), (one,))
+    whole = jax.jvp(lambda s: loss(s, TINY), (one,), (one,))
+    part = jax.jvp(lambda s: loss(s, 0.01), (one,), (one,))
+    # Same operations in the same order: equal to rounding of the compiled programs.
+    np.testing.assert_allclose([whole[0], part[0]], [full[0], full[0]], rtol=1e-12)
+    np.testing.assert_allclose(whole[1], full[1], rtol=1e-9)
+
+
+def test_benchmark_json_schema_on_a_tiny_run(tmp_path):
+    import robust_tuning
+
+    result = robust_tuning.main([
+        "--spaces", "impedance", "--methods", "random search,CMA-ES",
+        "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
+        "--population", "3", "--ics", "samples:1", "--out", str(tmp_path)])
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert any(f.endswith(".json") for f in files) and any(f.endswith(".png") for f in files)
+    saved = json.loads(next(tmp_path.glob("*.json")).read_text())
+    assert saved["device"] == result["device"]
+    assert saved["methods"]
+    for m in saved["methods"]:
+        for key in ("space", "method", "wall_s", "rollouts", "best_objective",
+                    "table3_pass_count"):
+            assert key in m
+        assert 0 <= m["table3_pass_count"] <= 30
+        # a budget shorter than one step: exactly one step ran
+        assert m["steps"] == 1 and m["rollouts"] == 3
+
+
+def test_benchmark_refuses_bad_arguments(capsys):
+    import robust_tuning
+
+    with pytest.raises(SystemExit) as e:
+        robust_tuning.main(["--alpha", "2"])
+    assert e.value.code == 2
+    assert "--alpha" in capsys.readouterr().err
