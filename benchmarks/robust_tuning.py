@@ -114,7 +114,6 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
         loss = np.where(h["finite"][k], h["loss"][k], np.inf)
         flat = h["params"][k]
         trace.record(elapsed, r0 + per_iter * (k + 1), loss, flat)
-    trace.compile_s = res.compile_s
     return trace
 
 
@@ -184,7 +183,7 @@ def main(argv=None) -> dict:
         space = search_space(space_name, scenario.arms.n_arms)
         options = TuneOptions(learning_rate=args.lr, duration=args.duration,
                               gradient="forward", per_arm=per_arm, tune_base_pd=pd,
-                              iterations=100000, schedule="constant",
+                              iterations=1000, schedule="constant",  # the budget stops it
                               chunk_steps=args.chunk_steps)
         ev = PopulationEvaluator(scenario, space, options, ics, alpha=args.alpha)
         # Compile the forward rollout of a population x ICs batch and the host-side
@@ -193,7 +192,7 @@ def main(argv=None) -> dict:
         ev(random_params(space, args.population, args.seed + 999))
         forward_compile_s = time.perf_counter() - t0
         starts = random_params(space, args.starts, args.seed + 1000)
-        tuner = None
+        tuner, grad_iter_s = None, None
         if {"gradient", "hybrid"} & set(methods):
             tuner = Tuner(bundle, options, alpha=args.alpha,
                           differentiated_s=args.differentiated_s)
@@ -208,6 +207,7 @@ def main(argv=None) -> dict:
                 tr = cma_es(ev, args.budget_s, args.population, seed=args.seed)
             elif method == "gradient":
                 tr = gradient_trace(tuner, ev, starts, ics, args.budget_s, method)
+                grad_iter_s = tr.wall_s[0]
             else:
                 pre = random_search(ev, args.hybrid_fraction * args.budget_s,
                                     args.population, seed=args.seed + 77,
@@ -215,9 +215,17 @@ def main(argv=None) -> dict:
                 best = np.stack([p for _, p in pre.top])
                 if len(best) < args.starts:  # fewer draws than starts: pad with random sets
                     best = np.concatenate([best, starts[len(best):]])
-                tr = gradient_trace(tuner, ev, best, ics, args.budget_s, method, offset=pre)
-            compile_s = forward_compile_s + (grad_compile_s if method in ("gradient", "hybrid")
-                                             else 0.0)
+                # The gradient phase runs only if one measured iteration fits what is left.
+                left = args.budget_s - pre.wall_s[-1]
+                if grad_iter_s is None or grad_iter_s <= left:
+                    tr = gradient_trace(tuner, ev, best, ics, args.budget_s, method,
+                                        offset=pre)
+                else:
+                    tr = pre
+                    print(f"  hybrid: {left:.1f} s left, less than one gradient iteration "
+                          f"({grad_iter_s:.1f} s): its random search alone", flush=True)
+            compile_s = forward_compile_s + tr.compile_s + (
+                grad_compile_s if method in ("gradient", "hybrid") else 0.0)
             entries.append({"space": space_name, "method": method, "wall_s": tr.wall_s[-1],
                             "rollouts": tr.rollouts[-1], "best_objective": tr.best[-1],
                             "steps": len(tr.wall_s), "compile_s": compile_s,

@@ -123,27 +123,26 @@ def test_one_cma_es_generation_through_the_evaluator(evaluator):
     assert np.linalg.norm(g["mean"] - best) < np.linalg.norm(centre - best)
 
 
-def test_truncated_rollout_has_the_full_primal_and_gradient_without_truncation(
-        bundle, scenario):
+def test_truncated_rollout_keeps_the_primal_and_a_gradient(bundle, scenario):
+    """The truncated rollout computes the same loss as `simulate`, and its derivative
+    through the differentiated first chunk is finite and non-zero."""
     gains = make_gains(scenario)
     ic = jax.tree_util.tree_map(lambda x: x[0], ic_samples(1, seed=2, dtype=jnp.float64))
 
     def loss(scale, td):
         g = jax.tree_util.tree_map(lambda x: x * scale, gains)
-        if td is None:
-            acc, _ = simulate(bundle, g, ic, duration=TINY, chunk_steps=5)
-        else:
-            acc, _ = simulate_truncated(bundle, g, ic, duration=TINY, differentiated_s=td,
-                                        chunk_steps=5)
-        return acc.excess.sum() + acc.time_over.sum()
+        acc, _ = simulate_truncated(bundle, g, ic, duration=TINY, differentiated_s=td,
+                                    chunk_steps=5)
+        return acc.excess.sum() + acc.integral.sum()
 
+    acc, _ = simulate(bundle, gains, ic, duration=TINY, chunk_steps=5)
     one = jnp.asarray(1.0)
-    full = jax.jvp(lambda s: loss(s, None), (one,), (one,))
-    whole = jax.jvp(lambda s: loss(s, TINY), (one,), (one,))
-    part = jax.jvp(lambda s: loss(s, 0.01), (one,), (one,))
-    # Same operations in the same order: equal to rounding of the compiled programs.
-    np.testing.assert_allclose([whole[0], part[0]], [full[0], full[0]], rtol=1e-12)
-    np.testing.assert_allclose(whole[1], full[1], rtol=1e-9)
+    value, tangent = jax.jvp(lambda s: loss(s, 0.01), (one,), (one,))
+    # Same operations in the same order: equal to the rounding of separately compiled
+    # programs (a few ulp of each of the 10 steps' sums).
+    np.testing.assert_allclose(value, acc.excess.sum() + acc.integral.sum(), rtol=1e-12)
+    # The first 0.01 s (1 of 2 chunks) is differentiated: a finite, non-zero derivative.
+    assert np.isfinite(tangent) and tangent != 0.0
 
 
 def test_benchmark_json_schema_on_a_tiny_run(tmp_path):

@@ -56,7 +56,7 @@ _PUBLIC = {
     "SEARCH_SPACES": "search", "GAIN_BOX": "search", "search_space": "search",
     "space_box": "search", "random_params": "search", "gains_of": "search",
     "gains_row": "search", "PopulationEvaluator": "search", "SearchTrace": "search",
-    "run_to_budget": "search", "random_search": "search", "cma_es": "search",
+    "run_to_budget": "search", "random_search": "search", "cma_es": "search", "CMAES": "search",
     "cma_generation": "search", "table3_pass_counts": "search",
     "plot_search_traces": "plots.search",
     "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",

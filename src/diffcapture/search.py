@@ -199,30 +199,65 @@ def random_search(evaluate: PopulationEvaluator, budget_s: float, population: in
     return run_to_budget(step, budget_s, trace, **kw)
 
 
+class CMAES:
+    """evosax's CMA-ES in a space's box scaled to [0, 1]^P, started at its centre with
+    step `sigma`; candidates are clipped to the box before evaluation. Needs the optional
+    `evosax` package. `warm_up()` compiles ask and tell (twice: the state's types settle
+    after the first tell) on made-up fitness, so that a timed search excludes it."""
+
+    def __init__(self, space: GainSpace, population: int, seed: int = 0,
+                 sigma: float = 0.25):
+        from evosax.algorithms import CMA_ES
+
+        self.lo, self.hi = space_box(space)
+        self.es = CMA_ES(population_size=population, solution=jnp.zeros(self.lo.size))
+        self.params = self.es.default_params.replace(std_init=jnp.asarray(sigma))
+        self.seed = seed
+        self.reset()
+
+    def reset(self):
+        self.key, sub = jax.random.split(jax.random.key(self.seed))
+        self.state = self.es.init(sub, jnp.full(self.lo.size, 0.5), self.params)
+
+    def ask(self) -> np.ndarray:
+        """The next generation's candidates as flat log gains (n, P)."""
+        self.key, sub = jax.random.split(self.key)
+        z, self._asked = self.es.ask(sub, self.state, self.params)
+        self._z = np.clip(np.asarray(z, float), 0.0, 1.0)
+        return self.lo + self._z * (self.hi - self.lo)
+
+    def tell(self, losses: np.ndarray) -> None:
+        """Updates the distribution from the candidates' losses (inf or NaN: worst)."""
+        self.key, sub = jax.random.split(self.key)
+        fitness = jnp.asarray(np.where(np.isfinite(losses), losses, 1e30))
+        self.state, _ = self.es.tell(sub, jnp.asarray(self._z, self._asked.mean.dtype),
+                                     fitness, self._asked, self.params)
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.lo + np.asarray(self.state.mean) * (self.hi - self.lo)
+
+    def warm_up(self) -> None:
+        for _ in range(2):
+            z = self.ask()
+            self.tell(np.linalg.norm(z - z.mean(0), axis=1))
+        jax.block_until_ready(self.state.mean)
+        self.reset()
+
+
 def cma_es(evaluate: PopulationEvaluator, budget_s: float, population: int,
            seed: int = 0, sigma: float = 0.25, **kw) -> SearchTrace:
-    """evosax's CMA-ES in the space's box scaled to [0, 1]^P (start at its centre, step
-    `sigma`), one generation = one batched evaluation, until the budget. Candidates are
-    clipped to the box before evaluation. Needs the optional `evosax` package."""
-    from evosax.algorithms import CMA_ES
-
-    lo, hi = space_box(evaluate.space)
-    es = CMA_ES(population_size=population, solution=jnp.zeros(lo.size))
-    params = es.default_params.replace(std_init=jnp.asarray(sigma))
-    key = jax.random.key(seed)
-    key, sub = jax.random.split(key)
-    state = [es.init(sub, jnp.full(lo.size, 0.5), params)]
-    trace = SearchTrace("CMA-ES")
+    """CMA-ES (`CMAES`, compiled before the clock starts), one generation = one batched
+    evaluation, until the budget."""
+    opt = CMAES(evaluate.space, population, seed, sigma)
+    t0 = time.perf_counter()
+    opt.warm_up()
+    trace = SearchTrace("CMA-ES", compile_s=time.perf_counter() - t0)
 
     def step(k):
-        nonlocal key
-        key, ask_key, tell_key = jax.random.split(key, 3)
-        z, st = es.ask(ask_key, state[0], params)
-        z = np.clip(np.asarray(z, float), 0.0, 1.0)
-        flat = lo + z * (hi - lo)
+        flat = opt.ask()
         losses = evaluate(flat)["loss"]
-        fitness = jnp.asarray(np.where(np.isfinite(losses), losses, 1e30))
-        state[0], _ = es.tell(tell_key, jnp.asarray(z, st.mean.dtype), fitness, st, params)
+        opt.tell(losses)
         return population * evaluate.n_ics, losses, flat
 
     return run_to_budget(step, budget_s, trace, **kw)
@@ -246,19 +281,9 @@ def table3_pass_counts(scenario: Scenario, gains: Gains, layout, *,
 def cma_generation(evaluate: PopulationEvaluator, population: int, seed: int = 0,
                    sigma: float = 0.25) -> dict:
     """One ask-evaluate-tell generation (for tests and probes): the candidates (n, P),
-    their losses and the updated mean in box coordinates."""
-    from evosax.algorithms import CMA_ES
-
-    lo, hi = space_box(evaluate.space)
-    es = CMA_ES(population_size=population, solution=jnp.zeros(lo.size))
-    params = es.default_params.replace(std_init=jnp.asarray(sigma))
-    k0, k1, k2 = jax.random.split(jax.random.key(seed), 3)
-    state = es.init(k0, jnp.full(lo.size, 0.5), params)
-    z, state = es.ask(k1, state, params)
-    z = np.clip(np.asarray(z, float), 0.0, 1.0)
-    losses = evaluate(lo + z * (hi - lo))["loss"]
-    state, _ = es.tell(k2, jnp.asarray(z, state.mean.dtype),
-                       jnp.asarray(np.where(np.isfinite(losses), losses, 1e30)), state,
-                       params)
-    return {"params": lo + z * (hi - lo), "loss": losses,
-            "mean": lo + np.asarray(state.mean) * (hi - lo)}
+    their losses and the updated mean, as flat log gains."""
+    opt = CMAES(evaluate.space, population, seed, sigma)
+    flat = opt.ask()
+    losses = evaluate(flat)["loss"]
+    opt.tell(losses)
+    return {"params": flat, "loss": losses, "mean": opt.mean}
