@@ -116,11 +116,14 @@ def test_one_cma_es_generation_through_the_evaluator(evaluator):
     assert np.all(np.isfinite(g["loss"]))
     # The generation's scores are the evaluator's own, rollout for rollout.
     np.testing.assert_array_equal(g["loss"], evaluator(g["params"])["loss"])
-    # CMA-ES moves its mean towards the better half: closer to the best candidate than
-    # the start (the box centre) was.
-    best = g["params"][np.argmin(g["loss"])]
-    centre = (lo + hi) / 2
-    assert np.linalg.norm(g["mean"] - best) < np.linalg.norm(centre - best)
+    # CMA-ES's new mean is old mean + sum_i w_i (x_i - old mean) over the better half,
+    # w_i >= 0 summing to at most 1 (Hansen's Eq. 42, c_m = 1; tied losses share a rank):
+    # inside the bounding box of the candidates and the old mean (the box centre), and
+    # moved. Tolerance: float32 rounding of box coordinates times the widest log range.
+    pts = np.vstack([g["params"], (lo + hi) / 2])
+    tol = 1e-6 * np.max(hi - lo)
+    assert np.all(g["mean"] >= pts.min(0) - tol) and np.all(g["mean"] <= pts.max(0) + tol)
+    assert np.linalg.norm(g["mean"] - (lo + hi) / 2) > tol
 
 
 def test_truncated_rollout_keeps_the_primal_and_a_gradient(bundle, scenario):
