@@ -18,16 +18,20 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
                        title: str = "Robust tuning at equal wall time") -> None:
     """One line per entry of `methods` (each with "space", "method" and a "trace" of
     wall_s and best lists): the best objective so far against wall time after
-    compilation; colour = search space, marker = method; the budget as a vertical line."""
+    compilation; colour and marker = method, line style = search space; the budget as a
+    vertical line."""
     fig, ax = plt.subplots(figsize=(8, 5))
     spaces = sorted({m["space"] for m in methods})
-    colours = dict(zip(spaces, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    styles = dict(zip(spaces, ("-", "--", ":", "-.")))
+    names = sorted({m["method"] for m in methods})
+    colours = dict(zip(names, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
     for m in methods:
         t, y = np.asarray(m["trace"]["wall_s"], float), np.asarray(m["trace"]["best"], float)
         ok = np.isfinite(y) & (np.abs(y) < 1e30)
         if not ok.any():
             continue
-        ax.step(t[ok], y[ok], where="post", color=colours[m["space"]],
+        ax.step(t[ok], y[ok], where="post", color=colours[m["method"]],
+                ls=styles[m["space"]],
                 marker=_MARKERS.get(m["method"], "."), ms=4, lw=1.3,
                 label=f"{m['space']}: {m['method']}")
     if budget_s is not None:
