@@ -22,10 +22,11 @@ LAYERS = (
     "signals", "conditions", "step", "rollout",
     "requirements", "cost", "evaluation",
     "gains_io", "grids", "chunk_store", "progress", "batch", "sweep", "objective", "tune",
-    "nominal", "dispersions", "montecarlo", "calibration", "calibration_analysis",
+    "search", "nominal", "dispersions", "montecarlo", "calibration", "calibration_analysis",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.actuators", "plots.scene",
-    "plots.capture", "plots.maps", "plots.tuning", "plots.montecarlo", "plots.calibration",
+    "plots.capture", "plots.maps", "plots.tuning", "plots.search", "plots.montecarlo",
+    "plots.calibration",
     "reports", "reports.common", "reports.trajectory", "reports.sweeps", "reports.nominal",
     "reports.tuning", "reports.montecarlo", "reports.calibration",
     # the command line
