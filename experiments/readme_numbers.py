@@ -85,8 +85,10 @@ def main(argv=None) -> int:
     if not args.no_run:
         env = {**os.environ, "JAX_PLATFORMS": "cpu"}
         env.pop("JAX_ENABLE_X64", None)
+        # --force: the folder is this project's own, committed results (its older files
+        # predate the manifest of files the tool wrote).
         subprocess.run([sys.executable, "-m", "diffcapture.cli", "nominal", "--out",
-                        str(RESULTS)], cwd=ROOT, env=env, check=True)
+                        str(RESULTS), "--force"], cwd=ROOT, env=env, check=True)
     summary = json.loads((ROOT / RESULTS / "summary.json").read_text())
     readme = ROOT / "README.md"
     text = readme.read_text("utf-8")
