@@ -19,7 +19,7 @@ PACKAGE = ROOT / "src" / "diffcapture"
 LAYERS = (
     "errors", "pytree", "scenario", "scenario_io", "tune_options",
     "mjx_compat", "mjcf", "jacobians", "physics", "actuation", "contact", "control",
-    "signals", "conditions", "step", "rollout",
+    "signals", "conditions", "step", "stages", "rollout",
     "requirements", "cost", "evaluation",
     "gains_io", "grids", "batch", "sweep", "objective", "tune", "nominal",
     # host side: figures and files

@@ -53,6 +53,7 @@ _PUBLIC = {
     "repeated_nominal": "conditions",
     "Layout": "mjcf", "initial_state": "step", "make_template": "step",
     "requirement_penalty": "objective",
+    "step_stages": "stages", "profile_state": "stages",
     "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",
     "write_history_csv": "reports.tuning",
     "plot_maps": "plots.maps", "plot_history": "plots.tuning",

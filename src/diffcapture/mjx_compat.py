@@ -12,7 +12,12 @@ Relied on, beyond the public API:
 - `has_constraint_rows(d)`: whether the model has any constraint row (contacts, limits),
   decided at trace time from array shapes, so a contact-free step skips the solver;
 - `constraint_rows(d)`: the constraint Jacobian, forces and contact list, to split MJX's
-  contact forces by plate.
+  contact forces by plate;
+- `position_stage(name)`: one sub-stage of `mjx.fwd_position` (POSITION_STAGES, MJX's
+  order), so the step can leave out the mass-matrix factorisation where Euler's implicit
+  damping factorises M + dt D anyway, and the profiler can time each sub-stage;
+- `euler_factorises(m)`: whether `mjx.euler` factorises M + dt D itself (implicit joint
+  damping on), decided from the model's flags at trace time.
 """
 
 from __future__ import annotations
@@ -24,14 +29,44 @@ import io
 # backend used here does not need it.
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401  (re-exported)
+    from mujoco.mjx._src import collision_driver as _collision_driver
+    from mujoco.mjx._src import constraint as _constraint
     from mujoco.mjx._src import smooth as _smooth
 
-__all__ = ["mjx", "solve_m", "has_constraint_rows", "constraint_rows", "check_mjx"]
+__all__ = ["mjx", "solve_m", "has_constraint_rows", "constraint_rows", "check_mjx",
+           "POSITION_STAGES", "position_stage", "euler_factorises"]
+
+# mjx.fwd_position, stage by stage, in MJX's order: (name, module, attribute).
+_POSITION_SOURCES = (
+    ("kinematics", _smooth, "kinematics"), ("com_pos", _smooth, "com_pos"),
+    ("camlight", _smooth, "camlight"), ("tendon", _smooth, "tendon"),
+    ("crb", _smooth, "crb"), ("tendon_armature", _smooth, "tendon_armature"),
+    ("factor_m", _smooth, "factor_m"), ("collision", _collision_driver, "collision"),
+    ("make_constraint", _constraint, "make_constraint"),
+    ("transmission", _smooth, "transmission"),
+)
+POSITION_STAGES = tuple(name for name, _, _ in _POSITION_SOURCES)
 
 
 def solve_m(m: mjx.Model, d: mjx.Data, x):
     """M^-1 x from the mass-matrix factorisation in `d` (after `mjx.fwd_position`)."""
     return _smooth.solve_m(m, d, x)
+
+
+def position_stage(name: str):
+    """The sub-stage `name` of mjx.fwd_position (one of POSITION_STAGES): f(m, d) -> d.
+    Running all of them in order is mjx.fwd_position."""
+    for stage, module, attr in _POSITION_SOURCES:
+        if stage == name:
+            return getattr(module, attr)
+    raise ValueError(f"position stage {name!r}: allowed {', '.join(POSITION_STAGES)}")
+
+
+def euler_factorises(m: mjx.Model) -> bool:
+    """True when mjx.euler integrates joint damping implicitly, i.e. factorises
+    M + dt D and solves qfrc_smooth + qfrc_constraint with it (so it never reads d.qacc
+    nor the factorisation of M from the position stage)."""
+    return not (int(m.opt.disableflags) & int(mjx.DisableBit.EULERDAMP))
 
 
 def _impl(d: mjx.Data):
@@ -58,6 +93,25 @@ def check_mjx(m: mjx.Model, d: mjx.Data) -> None:
     if not callable(getattr(_smooth, "solve_m", None)):
         raise RuntimeError(f"{where}: mujoco.mjx._src.smooth.solve_m is gone; "
                            "diffcapture.mjx_compat.solve_m needs a new source")
+    for stage, module, attr in _POSITION_SOURCES:
+        if not callable(getattr(module, attr, None)):
+            raise RuntimeError(f"{where}: {module.__name__}.{attr} is gone; "
+                               f"diffcapture.mjx_compat.position_stage({stage!r}) needs "
+                               "a new source")
+    import inspect
+    import re
+
+    from mujoco.mjx._src import forward as _forward
+    calls = re.findall(r"\.(\w+)\(m, d\)", inspect.getsource(_forward.fwd_position))
+    if tuple(calls) != POSITION_STAGES:
+        raise RuntimeError(f"{where}: mjx.fwd_position's stages are {calls}, not "
+                           f"{list(POSITION_STAGES)}; diffcapture.mjx_compat."
+                           "POSITION_STAGES needs updating")
+    euler_src = inspect.getsource(_forward.euler)
+    if "factor_m" not in euler_src or "EULERDAMP" not in euler_src:
+        raise RuntimeError(f"{where}: mjx.euler no longer factorises M + dt D under "
+                           "EULERDAMP; diffcapture.mjx_compat.euler_factorises needs "
+                           "a new rule")
     impl = getattr(d, "_impl", None)
     for name in ("efc_J", "efc_force", "contact"):
         if not hasattr(impl, name):

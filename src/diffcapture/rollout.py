@@ -34,13 +34,14 @@ from diffcapture.step import initial_state, make_template, physics_step
 
 
 def chunk_body(bundle: ModelBundle, n_steps_chunk: int, log_every: int | None, *,
-               saturation: str = "clip"):
+               saturation: str = "clip", unroll: int = 1):
     """The per-environment chunk: `n_steps_chunk` steps from (state, acc).
 
     Returns f(gains, state, acc, template, thresholds, total_steps, physics=None) ->
     (state, acc, log), with log a dict of decimated signals when `log_every` is set, else
     None. With `physics` (one element's Physics), the plant is built from it and the
     controller's hold is its traced `hold_steps` (controller.period_steps must be 1).
+    `unroll`: controller periods per iteration of the scan (lax.scan's unroll).
     """
     period = bundle.scenario.controller.period_steps
     dt = bundle.scenario.simulation.dt
@@ -76,7 +77,7 @@ def chunk_body(bundle: ModelBundle, n_steps_chunk: int, log_every: int | None, *
 
         if log_every is None:
             (state, acc), _ = jax.lax.scan(periods, (state, acc), None,
-                                           length=n_steps_chunk // period)
+                                           length=n_steps_chunk // period, unroll=unroll)
             return state, acc, None
 
         per_sample = max(log_every // period, 1)
@@ -147,7 +148,8 @@ class Rollout:
 
     def __init__(self, bundle: ModelBundle, *, dtype=None, log: bool = False,
                  chunk_steps: int | None = None, duration: float | None = None,
-                 mesh: jax.sharding.Mesh | None = None, saturation: str = "clip"):
+                 mesh: jax.sharding.Mesh | None = None, saturation: str = "clip",
+                 unroll: int = 1):
         self.bundle = bundle
         s = bundle.scenario
         self.dtype = dtype or jnp.result_type(float)
@@ -157,7 +159,8 @@ class Rollout:
                                                              self.log_every)
         self.chunk_steps = chunk
         self.mesh = mesh
-        body = jax.vmap(chunk_body(bundle, chunk, self.log_every, saturation=saturation),
+        body = jax.vmap(chunk_body(bundle, chunk, self.log_every, saturation=saturation,
+                                   unroll=unroll),
                         in_axes=(0, 0, 0, None, None, None, 0))
         dt = self.dtype
 

@@ -1,0 +1,282 @@
+"""Where one closed-loop step goes: fusions and kernels of the compiled step and of each
+of its stages, and the time of each stage alone.
+
+For the one-step function (`physics_step` on one environment, controller updating) and
+for every stage of `step_stages` (MJX's position sub-stages, fwd_velocity, contact, the
+controller's parts, actuation, solve_m, Euler) it reports, from the optimised HLO of
+`jax.jit(f).lower(...).compile()` on this backend:
+  fusions      `fusion` instructions outside fused computations (one kernel each on a GPU)
+  custom_calls library calls (LAPACK on the CPU; cuBLAS / cuSOLVER on a GPU)
+  kernels      every instruction outside fused computations that does work (fusions,
+               custom calls, dots, copies, ...: not parameters, constants, tuples,
+               bitcasts or control flow)
+and the time of each stage alone in a `lax.scan` of --steps steps at batch 1 (median of
+--repeats runs; each step's inputs depend on the previous step's outputs, so nothing is
+hoisted out of the loop; the `null` stage is that harness alone). The chunked rollout
+(`Rollout`, the step with its accumulators) is timed too. With --trace, a profiler trace
+of --trace-steps rollout steps is written under --out and the device events in it are
+counted per step (GPU kernels, where the trace names them).
+
+  python benchmarks/profile_step.py --steps 200 --repeats 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import datetime
+import gzip
+import json
+import os
+import platform
+import re
+import statistics
+import time
+from pathlib import Path
+
+# Instructions that launch nothing: bookkeeping and control flow.
+_FREE_OPS = {"parameter", "constant", "get-tuple-element", "tuple", "bitcast", "while",
+             "call", "conditional", "after-all", "opt-barrier", "partition-id",
+             "replica-id", "add-dependency"}
+# "  %name = <shape> opcode(operands), attributes": the shape may be a tuple with
+# /*index=5*/ comments and layouts in braces.
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*(?:\(.*?\)|[^\s(]+)\s+"
+                    r"([a-z][\w\-]*)\(")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=200, help="scan length of each timing")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs (median reported)")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    p.add_argument("--stages", default="", help="comma-separated subset (default all)")
+    p.add_argument("--unroll", default="1", help="comma-separated scan unroll factors of "
+                   "the rollout timing")
+    p.add_argument("--trace", action="store_true", help="profiler trace of the rollout")
+    p.add_argument("--trace-steps", type=int, default=100)
+    p.add_argument("--tag", default="", help="suffix of the result file name")
+    p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
+                   help="directory (file named after device and date) or a .json file")
+    return p.parse_args(argv)
+
+
+def _computations(text: str) -> tuple[dict[str, list[str]], str]:
+    """{name: instruction lines} of an HLO module's text, and the entry's name."""
+    comps, entry, name = {}, None, None
+    for line in text.splitlines():
+        head = re.match(r"^(ENTRY\s+)?%?([\w.\-]+)\s+\(.*\{\s*$", line)
+        if head and not line.startswith(" "):
+            name = head.group(2)
+            comps[name] = []
+            if head.group(1):
+                entry = name
+        elif line.startswith("}"):
+            name = None
+        elif name is not None:
+            comps[name].append(line)
+    return comps, entry
+
+
+def hlo_counts(text: str) -> dict:
+    """Fusions, custom calls and work-doing instructions of the computations that run
+    as a sequence of kernels: the entry and what while, conditional and call reach from
+    it (not fused computations nor reducers, whose work is inside one kernel)."""
+    comps, entry = _computations(text)
+    ops = collections.Counter()
+    seen, todo = set(), [entry]
+    while todo:
+        name = todo.pop()
+        if name in seen or name not in comps:
+            continue
+        seen.add(name)
+        for line in comps[name]:
+            match = _INSTR.match(line)
+            if not match:
+                continue
+            op = match.group(1)
+            ops[op] += 1
+            refs = re.findall(r"(?:body|condition|true_computation|false_computation)="
+                              r"%?([\w.\-]+)", line)
+            branches = re.search(r"branch_computations=\{([^}]*)\}", line)
+            if branches:
+                refs += [b.strip().lstrip("%") for b in branches.group(1).split(",")]
+            if op == "call":
+                refs += re.findall(r"to_apply=%?([\w.\-]+)", line)
+            todo.extend(refs)
+    work = {k: v for k, v in ops.items() if k not in _FREE_OPS}
+    return {"fusions": ops.get("fusion", 0), "custom_calls": ops.get("custom-call", 0),
+            "while_loops": ops.get("while", 0), "kernels": sum(work.values()),
+            "kernel_ops": dict(sorted(work.items(), key=lambda kv: -kv[1]))}
+
+
+def compiled_counts(jax, f, args) -> dict:
+    t0 = time.perf_counter()
+    compiled = jax.jit(f).lower(*args).compile()
+    out = hlo_counts(compiled.as_text())
+    out["compile_s"] = time.perf_counter() - t0
+    return out
+
+
+def scan_timer(jax, jnp, f, args, steps: int):
+    """A jitted function running f `steps` times in a scan, each step's float inputs
+    nudged by a scalar of the previous step's outputs (so XLA cannot hoist f)."""
+    def floats(tree):
+        return [x for x in jax.tree_util.tree_leaves(tree)
+                if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)]
+
+    def body(carry, _):
+        x, s = carry
+        x = jax.tree_util.tree_map(
+            lambda a: a + (s * 1e-30).astype(a.dtype)
+            if hasattr(a, "dtype") and jnp.issubdtype(a.dtype, jnp.floating) else a, x)
+        y = f(*x)
+        s = sum(jnp.sum(jnp.where(jnp.isfinite(v), v, 0.0)).astype(jnp.float32)
+                for v in floats(y))
+        return (x, s), None
+
+    @jax.jit
+    def run(x):
+        (x, s), _ = jax.lax.scan(body, (x, jnp.zeros((), jnp.float32)), None, length=steps)
+        return s
+
+    return run
+
+
+def median_time(jax, fn, arg, repeats: int) -> tuple[float, list[float]]:
+    jax.block_until_ready(fn(arg))
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(arg))
+        runs.append(time.perf_counter() - t0)
+    return statistics.median(runs), runs
+
+
+def count_trace_events(trace_dir: Path, steps: int) -> dict:
+    """Events per step in the perfetto trace of a profiler run, by process and thread
+    (the device's kernels sit on its stream threads); counts only, no interpretation
+    beyond marking processes whose name mentions a GPU."""
+    files = sorted(trace_dir.rglob("*.trace.json.gz")) + sorted(
+        trace_dir.rglob("perfetto_trace.json.gz"))
+    if not files:
+        return {"error": f"no trace json under {trace_dir.name}"}
+    with gzip.open(files[-1], "rt") as fh:
+        data = json.load(fh)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    pname, tname = {}, {}
+    for e in events:
+        if e.get("ph") == "M" and e.get("name") == "process_name":
+            pname[e["pid"]] = e["args"]["name"]
+        if e.get("ph") == "M" and e.get("name") == "thread_name":
+            tname[(e["pid"], e["tid"])] = e["args"]["name"]
+    counts = collections.Counter()
+    for e in events:
+        if e.get("ph") == "X":
+            counts[(pname.get(e["pid"], str(e["pid"])),
+                    tname.get((e["pid"], e.get("tid")), str(e.get("tid"))))] += 1
+    rows = [{"process": p, "thread": t, "events": n, "per_step": n / steps}
+            for (p, t), n in counts.most_common()]
+    gpu = [r for r in rows if "gpu" in r["process"].lower()]
+    return {"file": files[-1].name, "steps": steps, "threads": rows[:40],
+            "gpu_events_per_step": sum(r["per_step"] for r in gpu) if gpu else None}
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    import jax
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    else:
+        jax.config.update("jax_default_matmul_precision", "highest")
+    import jax.numpy as jnp
+    import mujoco
+    from importlib import metadata
+
+    from diffcapture import (Rollout, Scenario, TargetInitialState, build_model, make_gains,
+                             step_stages)
+
+    dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
+    s = Scenario()
+    bundle = build_model(s)
+    dev = jax.devices()[0]
+    host = {"device_kind": dev.device_kind, "platform": dev.platform,
+            "jax": jax.__version__, "jaxlib": metadata.version("jaxlib"),
+            "mujoco": mujoco.__version__, "mujoco_mjx": metadata.version("mujoco-mjx"),
+            "python": platform.python_version(), "host_cpu_count": os.cpu_count(),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(
+                timespec="seconds")}
+    print(f"device {host['device_kind']} ({host['platform']}), {args.dtype}", flush=True)
+    wanted = [x for x in args.stages.split(",") if x]
+    stages = []
+    for name, f, fargs in step_stages(bundle, dtype):
+        if wanted and name not in wanted and name not in ("null", "step"):
+            continue
+        counts = compiled_counts(jax, f, fargs)
+        timer = scan_timer(jax, jnp, f, fargs, args.steps)
+        t, runs = median_time(jax, timer, fargs, args.repeats)
+        row = {"stage": name, **counts, "scan_steps": args.steps,
+               "us_per_step": t / args.steps * 1e6,
+               "runs_us_per_step": [r / args.steps * 1e6 for r in runs]}
+        stages.append(row)
+        print(f"  {name:28s} fusions {row['fusions']:4d}  kernels {row['kernels']:4d}  "
+              f"custom calls {row['custom_calls']:3d}  {row['us_per_step']:9.1f} us",
+              flush=True)
+    null = next(r["us_per_step"] for r in stages if r["stage"] == "null")
+    for r in stages:
+        r["us_per_step_less_null"] = r["us_per_step"] - null
+
+    # The step as the rollout runs it (scan of the chunk, accumulators), batch 1.
+    gains = jax.tree_util.tree_map(lambda x: x[None], make_gains(s, dtype=dtype))
+    ics = TargetInitialState.from_speed_rate([3.0], [0.5], dtype=dtype)
+    rollouts = []
+    for unroll in [int(u) for u in args.unroll.split(",") if u]:
+        roll = Rollout(bundle, dtype=dtype, chunk_steps=args.steps,
+                       duration=args.steps * s.simulation.dt, unroll=unroll)
+        t0 = time.perf_counter()
+        roll(gains, ics)
+        first = time.perf_counter() - t0
+        runs = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            roll(gains, ics)
+            runs.append(time.perf_counter() - t0)
+        row = {"unroll": unroll, "batch": 1, "steps": args.steps, "first_call_s": first,
+               "us_per_step": statistics.median(runs) / args.steps * 1e6,
+               "runs_us_per_step": [r / args.steps * 1e6 for r in runs]}
+        rollouts.append(row)
+        print(f"  rollout unroll {unroll}: {row['us_per_step']:.1f} us a step "
+              f"(first call {first:.1f} s)", flush=True)
+
+    out_path = Path(args.out)
+    kind = host["device_kind"].replace(" ", "-").replace("/", "-")
+    if out_path.suffix != ".json":
+        name = f"profile_step-{kind}-{host['date'][:10]}" + (f"-{args.tag}" if args.tag
+                                                           else "")
+        out_path = out_path / f"{name}.json"
+    trace = None
+    if args.trace:
+        trace_dir = out_path.parent / f"{out_path.stem}-trace"
+        roll = Rollout(bundle, dtype=dtype, chunk_steps=args.trace_steps,
+                       duration=args.trace_steps * s.simulation.dt)
+        roll(gains, ics)
+        with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+            roll(gains, ics)
+        trace = count_trace_events(trace_dir, args.trace_steps)
+        print(f"  trace: {trace.get('gpu_events_per_step')} GPU events a step", flush=True)
+
+    step_row = next(r for r in stages if r["stage"] == "step")
+    result = {"host": host,
+              "config": {"dtype": args.dtype, "scenario": "default (paper controller, "
+                         "penalty contact)", "batch": 1, "steps": args.steps,
+                         "repeats": args.repeats},
+              "step": {k: step_row[k] for k in ("fusions", "kernels", "custom_calls",
+                                                "us_per_step")},
+              "stages": stages, "rollout": rollouts, "trace": trace}
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out_path}")
+
+
+if __name__ == "__main__":
+    main()
