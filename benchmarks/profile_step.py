@@ -210,21 +210,36 @@ def main(argv=None):
     wanted = [x for x in args.stages.split(",") if x]
     stages = []
     for name, f, fargs in step_stages(bundle, dtype):
-        if wanted and name not in wanted and name not in ("null", "step"):
+        if wanted and name not in wanted and name not in ("null", "null.data", "step"):
             continue
         counts = compiled_counts(jax, f, fargs)
         timer = scan_timer(jax, jnp, f, fargs, args.steps)
         t, runs = median_time(jax, timer, fargs, args.repeats)
-        row = {"stage": name, **counts, "scan_steps": args.steps,
+        # The harness's cost depends on the kind of input: MJX data or arrays.
+        harness = "null.data" if any(type(a).__name__ == "Data" for a in fargs) else "null"
+        row = {"stage": name, "harness": harness, **counts, "scan_steps": args.steps,
                "us_per_step": t / args.steps * 1e6,
                "runs_us_per_step": [r / args.steps * 1e6 for r in runs]}
         stages.append(row)
         print(f"  {name:28s} fusions {row['fusions']:4d}  kernels {row['kernels']:4d}  "
               f"custom calls {row['custom_calls']:3d}  {row['us_per_step']:9.1f} us",
               flush=True)
-    null = next(r["us_per_step"] for r in stages if r["stage"] == "null")
+    # The step as a rollout runs it: under vmap (here a batch of one), which batches
+    # every operation (the dots become batched dots, the factorisations batched ones).
+    f, fargs = next((f, a) for n, f, a in step_stages(bundle, dtype) if n == "step")
+    one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], fargs)
+    counts = compiled_counts(jax, jax.vmap(f), one)
+    t, runs = median_time(jax, scan_timer(jax, jnp, jax.vmap(f), one, args.steps), one,
+                          args.repeats)
+    stages.append({"stage": "step.vmap_batch1", "harness": "null", **counts,
+                   "scan_steps": args.steps, "us_per_step": t / args.steps * 1e6,
+                   "runs_us_per_step": [r / args.steps * 1e6 for r in runs]})
+    print(f"  {'step.vmap_batch1':28s} fusions {counts['fusions']:4d}  kernels "
+          f"{counts['kernels']:4d}  custom calls {counts['custom_calls']:3d}  "
+          f"{t / args.steps * 1e6:9.1f} us", flush=True)
+    null = {r["stage"]: r["us_per_step"] for r in stages if r["stage"].startswith("null")}
     for r in stages:
-        r["us_per_step_less_null"] = r["us_per_step"] - null
+        r["us_per_step_less_harness"] = r["us_per_step"] - null.get(r["harness"], 0.0)
 
     # The step as the rollout runs it (scan of the chunk, accumulators), batch 1.
     gains = jax.tree_util.tree_map(lambda x: x[None], make_gains(s, dtype=dtype))
@@ -271,7 +286,7 @@ def main(argv=None):
                          "penalty contact)", "batch": 1, "steps": args.steps,
                          "repeats": args.repeats},
               "step": {k: step_row[k] for k in ("fusions", "kernels", "custom_calls",
-                                                "us_per_step")},
+                                                "while_loops", "us_per_step")},
               "stages": stages, "rollout": rollouts, "trace": trace}
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(result, indent=2) + "\n")

@@ -7,6 +7,8 @@ Tolerances:
 - DAMPED_RTOL: the same identity with the default damped pseudo-inverse, whose docstring
   (Controller.pinv_damping) promises the regular solution unchanged to 1e-10.
 - JDOT_RTOL: J'_ll Q' against JVPs through MJX kinematics, relative to its size.
+- SOLVE_FACTOR: the closed-form 3 x 3 solve against LU, in units of cond(G) * eps (both
+  backward stable for n = 3: forward error a small multiple of cond * eps each).
 - REACTION_AWARE_FACTOR: the reaction-aware law's free-space residual of Eq. 5 must be at
   least this many times smaller than the paper's law's, on each of x, y and the angle.
 """
@@ -24,13 +26,14 @@ from mujoco import mjx
 from diffcapture import step as loop
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import ImpedanceGains, control_inputs, endpoint_jacobians, \
-    impedance_qacc, last_link_endpoint, make_gains
+    impedance_qacc, impedance_qaccs, last_link_endpoint, make_gains, solve_sym3
 from diffcapture.mjcf import build_model
 
 EQ6_RTOL = 1e-10
 DAMPED_RTOL = 1e-10
 JDOT_RTOL = 1e-10
 REACTION_AWARE_FACTOR = 50.0
+SOLVE_FACTOR = 20.0  # forward error of a 3 x 3 solve, in units of cond * eps
 N_STATES = 8  # random states for the identities
 
 # Free-space closed loop: 1 s from rest but for a small velocity on every arm joint.
@@ -100,13 +103,31 @@ def test_eq6_identity(free_space_scenario, free_space_bundle, inputs_at, pinv_da
     n_arms = free_space_scenario.arms.n_arms
     g = _random_impedance(N_STATES, n_arms, seed=4)
     assert float(jnp.linalg.norm(u.A_el[..., :2], axis=-1).min()) > 1.0  # springs loaded (N)
+    # impedance_qaccs (all arms at once, closed-form Gram solve) is what the law runs.
+    all_arms = jax.vmap(lambda gi, ui: impedance_qaccs(gi, ui, damping))(g, u)
     for arm in range(n_arms):
         qacc = jax.vmap(lambda gi, ui: impedance_qacc(gi, ui, arm, damping),
                         in_axes=(0, 0))(g, u)
-        terms = np.asarray(_eq6_terms(g, u, qacc, arm))
-        residual = terms.sum(axis=1)
-        scale = np.abs(terms).max(axis=1)
-        assert np.all(np.abs(residual) <= rtol * scale), np.abs(residual / scale).max()
+        for q in (qacc, all_arms[:, arm]):
+            terms = np.asarray(_eq6_terms(g, u, q, arm))
+            residual = terms.sum(axis=1)
+            scale = np.abs(terms).max(axis=1)
+            assert np.all(np.abs(residual) <= rtol * scale), np.abs(residual / scale).max()
+
+
+def test_closed_form_3x3_solve():
+    """solve_sym3 against LU with pivoting on random SPD matrices of condition numbers up
+    to 1e6: both are backward stable to a small multiple of eps, so the solutions agree to
+    SOLVE_FACTOR * cond * eps (relative, float64)."""
+    rng = np.random.default_rng(11)
+    for cond in (1.0, 1e2, 1e4, 1e6):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        G = q @ np.diag([1.0, cond ** 0.5, cond]) @ q.T * rng.uniform(0.1, 1e4)
+        b = rng.normal(size=3)
+        x = np.asarray(solve_sym3(jnp.asarray(G), jnp.asarray(b)))
+        ref = np.linalg.solve(G, b)
+        err = np.abs(x - ref).max() / np.abs(ref).max()
+        assert err <= SOLVE_FACTOR * cond * np.finfo(float).eps, (cond, err)
 
 
 def test_jdot_qdot_is_the_jacobian_derivative(free_space_bundle, inputs_at):

@@ -123,32 +123,45 @@ def penalty_contact(bundle: ModelBundle, d: mjx.Data, params=None):
     """
     s, lay, m = bundle.scenario, bundle.layout, bundle.mj_model
     params = s.contact if params is None else params
+    n = s.arms.n_arms
+    plates = [int(b) for b in lay.plate_bodies]
     t_center, t_rot = _planar_pose(d, lay.target_body)
     t_half = jnp.full((2,), s.target.target_side / 2)
     t_twist = _planar_twist(m, d, lay.target_body)
     p_half = jnp.array([s.plate.plate_thickness / 2, s.plate.height / 2])
-    xfrc = jnp.zeros((m.nbody, 6), d.qpos.dtype)
-    forces, gaps = [], []
-    for k in range(s.arms.n_arms):
-        body = int(lay.plate_bodies[k])
-        p_center, p_rot = _planar_pose(d, body)
-        p_twist = _planar_twist(m, d, body)
+    poses = [_planar_pose(d, b) for b in plates]
+    p_twists = [_planar_twist(m, d, b) for b in plates]
+    # Every arm's 2 x 4 corner queries in one batch (one fused program rather than one
+    # per arm and direction): the plate's corners against the target, the target's
+    # corners against the plate, each point with its own body's and the box's twist.
+    rows = []
+    for k in range(n):
+        p_center, p_rot = poses[k]
         plate_pts = box_corners(p_center, p_rot, p_half)
         target_pts = box_corners(t_center, t_rot, t_half)
-        f_on_plate_pts, sd1 = _point_contacts(params, plate_pts, p_twist,
-                                              (t_center, t_rot, t_half), t_twist)
-        f_on_target_pts, sd2 = _point_contacts(params, target_pts, t_twist,
-                                               (p_center, p_rot, p_half), p_twist)
+        for pts, own, box in ((plate_pts, p_twists[k], (t_center, t_rot, t_half, *t_twist)),
+                              (target_pts, t_twist, (p_center, p_rot, p_half, *p_twists[k]))):
+            rows.append((pts, *(jnp.broadcast_to(x, (4,) + jnp.shape(x)) for x in
+                                (*own, *box))))
+    batch = [jnp.concatenate([r[i] for r in rows]) for i in range(len(rows[0]))]
+    f_pts, signed = jax.vmap(
+        lambda p, v, w, c, bc, br, bh, bv, bw, bcom: _point_contacts(
+            params, p[None], (v, w, c), (bc, br, bh), (bv, bw, bcom)))(*batch)
+    f_pts, signed = f_pts[:, 0].reshape(n, 2, 4, 2), signed[:, 0].reshape(n, 2, 4)
+    xfrc = jnp.zeros((m.nbody, 6), d.qpos.dtype)
+    forces, gaps = [], []
+    for k in range(n):
+        body, p_center = plates[k], poses[k][0]
         # Wrenches about each body's centre of mass, equal and opposite at each point.
-        pts = jnp.concatenate([plate_pts, target_pts])
-        f_plate = jnp.concatenate([f_on_plate_pts, -f_on_target_pts])
+        pts = batch[0].reshape(n, 8, 2)[k]
+        f_plate = jnp.concatenate([f_pts[k, 0], -f_pts[k, 1]])
         f_total = f_plate.sum(0)
         tau_plate = cross2(pts - p_center, f_plate).sum()
         tau_target = cross2(pts - t_center, -f_plate).sum()
         xfrc = xfrc.at[body, :2].add(f_total).at[body, 5].add(tau_plate)
         xfrc = xfrc.at[lay.target_body, :2].add(-f_total).at[lay.target_body, 5].add(tau_target)
         forces.append(f_total)
-        gaps.append(jnp.minimum(sd1.min(), sd2.min()))
+        gaps.append(signed[k].min())
     return xfrc, jnp.stack(forces), jnp.stack(gaps)
 
 

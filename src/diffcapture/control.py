@@ -184,6 +184,36 @@ def damped_pinv(A: jax.Array, damping: float) -> jax.Array:
     return jnp.linalg.solve(gram, A).T
 
 
+def solve_sym3(G: jax.Array, b: jax.Array) -> jax.Array:
+    """G^-1 b for a symmetric positive definite 3 x 3 G and b (3,), in closed form: the
+    adjugate over the determinant. A handful of element-wise operations that fuse with
+    their neighbours, where jnp.linalg.solve runs an LU factorisation, its pivoting loop
+    and two triangular solves. Its rounding error is that of LU with pivoting to within
+    a small factor (both grow as cond(G) * eps)."""
+    a00, a01, a02, a11, a12, a22 = G[0, 0], G[0, 1], G[0, 2], G[1, 1], G[1, 2], G[2, 2]
+    c00, c01, c02 = a11 * a22 - a12 * a12, a02 * a12 - a01 * a22, a01 * a12 - a02 * a11
+    c11, c12, c22 = a00 * a22 - a02 * a02, a01 * a02 - a00 * a12, a00 * a11 - a01 * a01
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    return jnp.stack([c00 * b[0] + c01 * b[1] + c02 * b[2],
+                      c01 * b[0] + c11 * b[1] + c12 * b[2],
+                      c02 * b[0] + c12 * b[1] + c22 * b[2]]) / det
+
+
+def impedance_qaccs(gains: ImpedanceGains, u: ControlInputs, damping: float) -> jax.Array:
+    """Eq. 6 for every arm at once, (n_arms, nv): `impedance_qacc` of each arm, with
+    -(M_i J_ll)^+ r = -A^T (A A^T + lambda^2 I)^-1 r applied to the vector r (the Gram
+    solve by `solve_sym3`), products as element-wise sums so the whole law fuses."""
+    Mi = jnp.stack([gains.m_T, gains.m_T, gains.m_R], -1)  # (n_arms, 3)
+    Di = jnp.stack([gains.c_T, gains.c_T, gains.c_R], -1)
+    Ki = jnp.stack([gains.k_T, gains.k_T, gains.k_R], -1)
+    A = Mi[..., None] * u.J_ll  # (n_arms, 3, nv)
+    rhs = Mi * u.Jdot_qdot + Di * u.edot_ll + Ki * u.e_ll + u.A_el
+    eye = jnp.eye(3, dtype=A.dtype)
+    gram = jnp.sum(A[:, :, None, :] * A[:, None, :, :], -1) + (damping**2) * eye
+    y = jax.vmap(solve_sym3)(gram, rhs)  # (n_arms, 3)
+    return -jnp.sum(A * y[..., None], axis=1)
+
+
 def _diag3(t: jax.Array, r: jax.Array) -> jax.Array:
     return jnp.stack([t, t, r])
 
@@ -249,10 +279,13 @@ def paper_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.A
     lay = bundle.layout
     damping = bundle.scenario.controller.pinv_damping
     bias = u.bias - u.passive
-    parts = [base_body_frame(u.base_angle, base_generalized_force(gains.base_pd, u, lay))]
+    # H Q''_B and every arm's H Q''_k in one product (H is symmetric: rows of Q H).
+    qaccs = jnp.concatenate([base_pd_qacc(gains.base_pd, u, lay)[None],
+                             impedance_qaccs(gains.impedance, u, damping)])
+    forces = jnp.sum(qaccs[:, None, :] * u.H[None], -1) + bias
+    parts = [base_body_frame(u.base_angle, forces[0, lay.base_dofs])]
     for k in range(bundle.scenario.arms.n_arms):
-        g_arm = u.H @ impedance_qacc(gains.impedance, u, k, damping) + bias
-        parts.append(g_arm[lay.arm_dofs[k]])
+        parts.append(forces[k + 1, lay.arm_dofs[k]])
     return jnp.concatenate(parts)
 
 

@@ -7,7 +7,8 @@ fwd_position: collision, constraints, transmission), fwd_position whole, fwd_vel
 the penalty contact, the controller's parts (endpoint Jacobians J_ll, J'_ll Q', the
 measured inputs whole, the two arms' damped pseudo-inverses, the base PD, the control
 law whole), the actuators and MJX's actuation, the smooth acceleration solve (solve_m),
-Euler, and the whole step. `null` is the identity: the harness's own cost.
+Euler, and the whole step. `null` (on a vector) and `null.data` (on MJX data) are the
+identity: the harness's own cost for a stage of each kind of input.
 """
 
 from __future__ import annotations
@@ -106,12 +107,16 @@ def step_stages(bundle: ModelBundle, dtype, seed: int = 0) -> list[tuple[str, ob
 
     return [
         ("null", lambda x: x, (state.qpos,)),
+        ("null.data", lambda d: d, (d_vel,)),
         ("kinematics", lambda d: position_stage("kinematics")(m, d), (d0,)),
         ("com_pos", lambda d: position_stage("com_pos")(m, d), (d_kin,)),
         ("crb", lambda d: crb_part(m, d), (d_com,)),
         ("factor_m", lambda d: position_stage("factor_m")(m, d), (d_crb,)),
         ("position_rest", lambda d: _position_part(rest)(m, d), (d_fac,)),
         ("fwd_position", lambda d: mjx.fwd_position(m, d), (d0,)),
+        ("fwd_position_without_factor_m",
+         lambda d: _position_part(tuple(x for x in POSITION_STAGES if x != "factor_m"))(m, d),
+         (d0,)),
         ("fwd_velocity", lambda d: mjx.fwd_velocity(m, d), (d_pos,)),
         ("contact", lambda d: step_mod._contact(bundle, plant, d), (d_vel,)),
         ("controller.jacobians", jacobians, (d_vel,)),

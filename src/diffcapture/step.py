@@ -16,7 +16,8 @@ from diffcapture.conditions import TargetInitialState
 from diffcapture.control import Gains, control_inputs, controls
 from diffcapture.jacobians import wrench_to_qfrc
 from diffcapture.mjcf import ModelBundle
-from diffcapture.mjx_compat import has_constraint_rows, mjx, solve_m
+from diffcapture.mjx_compat import (POSITION_STAGES, euler_factorises, has_constraint_rows, mjx,
+                                    position_stage, solve_m)
 from diffcapture.physics import Plant, scenario_plant
 from diffcapture.pytree import pytree_dataclass
 
@@ -56,11 +57,24 @@ def initial_state(bundle: ModelBundle, ic: TargetInitialState, dtype,
                     diverged=jnp.zeros((), bool), diverged_at=jnp.asarray(-1.0, dtype))
 
 
+def _shares_euler_factorisation(plant: Plant, template: mjx.Data) -> bool:
+    """True when the only use of M's factorisation would be the smooth acceleration that
+    Euler recomputes: no constraint rows (no solver) and Euler's implicit damping on,
+    which factorises M + dt D itself. Then the step factorises once, in Euler."""
+    return not has_constraint_rows(template) and euler_factorises(plant.model)
+
+
 def _data_at(plant: Plant, template: mjx.Data, state: SimState) -> mjx.Data:
-    """Position and velocity stages of MJX forward dynamics at the state."""
+    """Position and velocity stages of MJX forward dynamics at the state (without the
+    factorisation of M where Euler factorises M + dt D anyway)."""
     m = plant.model
     d = template.replace(qpos=state.qpos, qvel=state.qvel)
-    d = mjx.fwd_position(m, d)
+    if _shares_euler_factorisation(plant, template):
+        for name in POSITION_STAGES:
+            if name != "factor_m":
+                d = position_stage(name)(m, d)
+    else:
+        d = mjx.fwd_position(m, d)
     return mjx.fwd_velocity(m, d)
 
 
@@ -80,6 +94,10 @@ def _finish_step(bundle: ModelBundle, plant: Plant, d: mjx.Data, ctrl, xfrc) -> 
     d = d.replace(ctrl=ctrl, qfrc_applied=qfrc)
     d = mjx.fwd_actuation(m, d)
     qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
+    if _shares_euler_factorisation(plant, d):
+        # Euler solves (M + dt D) qacc = qfrc_smooth with its own factorisation and reads
+        # neither qacc_smooth nor qacc (only as the next solver warm start: no solver).
+        return mjx.euler(m, d.replace(qfrc_smooth=qfrc_smooth))
     d = d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=solve_m(m, d, qfrc_smooth))
     if not has_constraint_rows(d):
         d = d.replace(qacc=d.qacc_smooth)
