@@ -275,10 +275,14 @@ def main(argv=None):
         roll = Rollout(bundle, dtype=dtype, chunk_steps=args.trace_steps,
                        duration=args.trace_steps * s.simulation.dt)
         roll(gains, ics)
-        with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
-            roll(gains, ics)
-        trace = count_trace_events(trace_dir, args.trace_steps)
-        print(f"  trace: {trace.get('gpu_events_per_step')} GPU events a step", flush=True)
+        try:
+            with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+                roll(gains, ics)
+            trace = count_trace_events(trace_dir, args.trace_steps)
+        except Exception as exc:  # a profiler backend that is missing or fails
+            trace = {"error": f"{type(exc).__name__}: {exc}"}
+        print(f"  trace: {trace.get('gpu_events_per_step')} GPU events a step "
+              f"{trace.get('error', '')}", flush=True)
 
     step_row = next(r for r in stages if r["stage"] == "step")
     result = {"host": host,

@@ -37,3 +37,21 @@ def test_check_names_what_is_missing(monkeypatch):
     monkeypatch.delattr(mjx_compat._smooth, "solve_m")
     with pytest.raises(RuntimeError, match="solve_m"):
         mjx_compat.check_mjx(bundle.mjx_model, d)
+
+
+def test_position_stages_are_fwd_position(monkeypatch):
+    """The sub-stages the step runs one by one are mjx.fwd_position's, in its order, and
+    a stage that disappears from MJX is named."""
+    bundle = build_model(Scenario())
+    m = bundle.mjx_model
+    d = mjx_compat.mjx.make_data(m)
+    assert mjx_compat.euler_factorises(m)  # the scenario keeps Euler's implicit damping
+    staged = d
+    for name in mjx_compat.POSITION_STAGES:
+        staged = mjx_compat.position_stage(name)(m, staged)
+    whole = mjx_compat.mjx.fwd_position(m, d)
+    for field in ("xpos", "xmat", "cdof", "subtree_com", "site_xpos"):
+        assert (getattr(staged, field) == getattr(whole, field)).all(), field
+    monkeypatch.delattr(mjx_compat._smooth, "crb")
+    with pytest.raises(RuntimeError, match="crb"):
+        mjx_compat.check_mjx(m, d)

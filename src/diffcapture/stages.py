@@ -19,7 +19,8 @@ import jax.numpy as jnp
 from diffcapture import step as step_mod
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import (base_body_frame, base_generalized_force, control_inputs,
-                                 controls, impedance_qacc, make_gains)
+                                 controls, impedance_qacc, impedance_qaccs,
+                                 make_gains)
 from diffcapture.jacobians import point_jacobian, point_jacobian_dot, wrench_to_qfrc
 from diffcapture.mjcf import ModelBundle
 from diffcapture.mjx_compat import POSITION_STAGES, mjx, position_stage, solve_m
@@ -86,7 +87,10 @@ def step_stages(bundle: ModelBundle, dtype, seed: int = 0) -> list[tuple[str, ob
             out.append(jnp.stack([jp[:, 0], jp[:, 1], jr[:, 2]]) @ d.qvel)
         return out
 
-    def pseudo_inverses(g, uu):
+    def pseudo_inverses(g, uu):  # as the law runs them: both arms at once
+        return impedance_qaccs(g.impedance, uu, damping)
+
+    def pseudo_inverses_lu(g, uu):  # one arm at a time, jnp.linalg.solve (LU)
         return [impedance_qacc(g.impedance, uu, k, damping) for k in range(n_arms)]
 
     def base_pd(g, uu):
@@ -123,6 +127,7 @@ def step_stages(bundle: ModelBundle, dtype, seed: int = 0) -> list[tuple[str, ob
         ("controller.jdot_qdot", jdot_qdot, (d_vel,)),
         ("controller.inputs", lambda d: control_inputs(bundle, d, plant), (d_vel,)),
         ("controller.pseudo_inverses", pseudo_inverses, (gains, u)),
+        ("controller.pseudo_inverses_lu", pseudo_inverses_lu, (gains, u)),
         ("controller.base_pd", base_pd, (gains, u)),
         ("controller.law", lambda g, uu: controls(g, uu, bundle, plant), (gains, u)),
         ("actuation", actuation, (state, command, d_vel, xfrc)),
