@@ -30,8 +30,9 @@ def register(sub) -> None:
     g.add_argument("--out", metavar="DIR", default=str(DEFAULT_OUT),
                    help=f"output folder (default {DEFAULT_OUT})")
     g.add_argument("--narrative-only", action="store_true",
-                   help="only the nominal and worst cases (no Table 2): a cheap screen")
-    g.add_argument("--no-figures", action="store_true", help="write no figures")
+                   help="only the nominal and worst cases (no Table 2): a cheap screen "
+                        "(default: Table 2 as well)")
+    g.add_argument("--no-figures", action="store_true", help="write no figures (default: write them)")
     add_scenario_arguments(g)
     add_batch_arguments(g)
     g.set_defaults(func=run)
