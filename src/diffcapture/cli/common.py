@@ -131,7 +131,10 @@ def check_max_batch(args) -> None:
         check_number("--max-batch", args.max_batch, lo=1, hi=MAX_BATCH_LIMIT, integer=True)
 
 
-def add_batch_arguments(p: argparse.ArgumentParser) -> None:
+def add_batch_arguments(p: argparse.ArgumentParser, *, parts: bool = True) -> None:
+    """--duration, --max-batch, --no-resume, --quiet, --part (unless `parts` is False:
+    a job that cannot be split over hosts) and the safety options, for every job that
+    runs batches."""
     p.add_argument("--duration", type=float, metavar="S",
                    help="simulated seconds per rollout (default: simulation.duration, 60 s)")
     p.add_argument("--max-batch", type=int, metavar="N",
@@ -142,54 +145,12 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true",
                    help="no progress output (default: a bar on a terminal, else a line "
                         "every few seconds, on stderr)")
-    p.add_argument("--part", metavar="I/N",
-                   help="compute only chunks c with c %% N == I, for N hosts or jobs sharing "
-                        "--out; 'auto' takes I and N from jax.distributed (docs/scaling.md) "
-                        "(default: every chunk)")
+    if parts:
+        p.add_argument("--part", metavar="I/N",
+                       help="compute only chunks c with c %% N == I, for N hosts or jobs "
+                            "sharing --out; 'auto' takes I and N from jax.distributed "
+                            "(docs/scaling.md) (default: every chunk)")
     add_safety_arguments(p)
-
-
-def _part(args):
-    """(index, count) from --part, starting jax.distributed for 'auto'."""
-    if not args.part:
-        return None
-    from diffcapture.sweep import GridError
-
-    if args.part == "auto":
-        import jax
-
-        if not getattr(args, "_distributed", False):  # once per process
-            jax.distributed.initialize()
-            args._distributed = True
-        return jax.process_index(), jax.process_count()
-    try:
-        i, n = (int(v) for v in args.part.split("/"))
-    except ValueError:
-        raise GridError(f"--part {args.part!r}: expected I/N, e.g. 0/4, or auto") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise GridError(f"--part {args.part}: allowed 0 <= I < N")
-    return i, n
-
-
-def _sweep_parts(args, job):
-    """Runs job(part); a part that finishes before the others waits for them under
-    jax.distributed (process 0 then merges) or says how to merge later."""
-    from diffcapture.sweep import IncompleteSweep
-
-    part = _part(args)
-    try:
-        return job(part)
-    except IncompleteSweep as err:
-        if args.part != "auto":
-            print(f"part {part[0]}/{part[1]} done: {err}")
-            return None
-    from jax.experimental import multihost_utils
-
-    multihost_utils.sync_global_devices("diffcapture sweep parts")
-    if part[0] != 0:
-        print(f"part {part[0]}/{part[1]} done; process 0 writes the results")
-        return None
-    return job(None)
 
 
 def sweep_part(args):

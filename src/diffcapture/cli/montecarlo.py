@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from diffcapture.cli.common import (add_safety_arguments, add_scenario_arguments,
+from diffcapture.cli.common import (add_batch_arguments, add_scenario_arguments,
                                     check_max_batch, check_number, chunk_cache, out_folder,
                                     run_duration, scenario_from_args)
 from diffcapture.errors import ScenarioError
@@ -40,17 +40,7 @@ def register(sub) -> None:
     p.add_argument("--out", metavar="DIR", default=DEFAULT_OUT,
                    help=f"output folder (default {DEFAULT_OUT})")
     add_scenario_arguments(p)
-    p.add_argument("--duration", type=float, metavar="S",
-                   help="simulated seconds per sample (default: the scenario's, 60 s)")
-    p.add_argument("--max-batch", type=int, metavar="N",
-                   help="most rollouts in one chunk (default: 64 on a CPU, 8192 on a GPU)")
-    p.add_argument("--no-resume", action="store_true",
-                   help="ignore finished chunks of an earlier run and recompute them "
-                        "(default: reuse them, the run resumes)")
-    p.add_argument("--quiet", action="store_true",
-                   help="no progress output (default: a bar on a terminal, else a line "
-                        "every few seconds, on stderr)")
-    add_safety_arguments(p)
+    add_batch_arguments(p, parts=False)
     p.set_defaults(func=run)
 
 

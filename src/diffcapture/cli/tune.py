@@ -4,7 +4,6 @@ from one or many starts, on the nominal target state or a robust set of them."""
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 from diffcapture.cli.common import (GRID_BEST, add_safety_arguments, add_scenario_arguments,
                                     check_number, duration_words, floats, out_folder,
