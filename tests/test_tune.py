@@ -31,7 +31,7 @@ from diffcapture.grids import table2_gains
 from diffcapture.objective import GainSpace
 from diffcapture.plots.tuning import plot_history
 from diffcapture.reports.tuning import write_history_csv
-from diffcapture.tune import Tuner, _unflatten, parse_start, perturbed_starts
+from diffcapture.tune import Tuner, parse_start, perturbed_starts
 from diffcapture.tune_options import TuneOptions
 
 # 0.25 s: contact begins at about 0.04 s, so the horizon holds the impact and its first
@@ -86,7 +86,7 @@ def fd_gradient(tuner, start, nominal_ic):
         plus, minus = theta.copy(), theta.copy()
         plus[j] += FD_STEP
         minus[j] -= FD_STEP
-        pair = stack_gains([space.decode(_unflatten(space, p), start) for p in (plus, minus)])
+        pair = stack_gains([space.decode(space.unflatten(p), start) for p in (plus, minus)])
         loss = tuner.evaluate(pair, nominal_ic)["loss"]
         fd[j] = (loss[0] - loss[1]) / (2 * FD_STEP)
     return fd

@@ -57,10 +57,9 @@ from diffcapture.control import (BASE_PD_FIELDS, IMPEDANCE_FIELDS, BasePDGains, 
 from diffcapture.cost import cost_eq15
 from diffcapture.mjcf import ModelBundle
 from diffcapture.requirements import REQUIREMENTS, requirement_margins
-from diffcapture.rollout import chunk_body, simulate, time_chunks
+from diffcapture.rollout import chunk_runner, simulate
 from diffcapture.scenario import Scenario
-from diffcapture.signals import SIGNAL_INDEX, initial_accumulators, signal_thresholds
-from diffcapture.step import initial_state, make_template
+from diffcapture.signals import SIGNAL_INDEX
 from diffcapture.errors import ScenarioError
 from diffcapture.tune_options import TuneOptions
 
@@ -149,8 +148,8 @@ class GainSpace:
         return np.concatenate(parts, -1)
 
     def unflatten(self, flat) -> dict:
-        """params (one start, numpy) from a flat (P,) vector in the order of `names`."""
-        flat = np.asarray(flat)
+        """params (one start) from a flat (P,) vector in the order of `names`: numpy on
+        the host, or a traced jax array inside vmap/jit (slicing only)."""
         n_imp = 6 * (self.n_arms if self.per_arm else 1)
         imp = flat[:n_imp]
         params = {"log_impedance": imp.reshape(self.n_arms, 6) if self.per_arm else imp}
@@ -178,23 +177,10 @@ def simulate_truncated(bundle: ModelBundle, gains: Gains, ic: TargetInitialState
     """`rollout.simulate` (smooth saturation, the scenario's physics) whose gradient
     follows the gains through the chunks that start before `differentiated_s` only (the
     module docstring). Returns (Accumulators, SimState), equal to simulate's."""
-    s = bundle.scenario
-    dtype = jnp.result_type(float)
-    total_steps, chunk, n_chunks = time_chunks(s, duration, chunk_steps, None)
-    n_diff = min(n_chunks, max(1, math.ceil(differentiated_s / (chunk * s.simulation.dt))))
-    body = chunk_body(bundle, chunk, None, saturation="smooth")
-    template = make_template(bundle, dtype)
-    thresholds = signal_thresholds(s, dtype)
-    total = jnp.asarray(total_steps, jnp.int32)
-
-    def run_chunk(g, carry):
-        state, acc = carry
-        state, acc, _ = body(g, state, acc, template, thresholds, total, None)
-        return state, acc
-
-    if checkpoint:
-        run_chunk = jax.checkpoint(run_chunk)
-    carry = (initial_state(bundle, ic, dtype, None), initial_accumulators(s, dtype))
+    run_chunk, carry, n_chunks, chunk = chunk_runner(
+        bundle, ic, duration=duration, chunk_steps=chunk_steps, checkpoint=checkpoint)
+    dt = bundle.scenario.simulation.dt
+    n_diff = min(n_chunks, max(1, math.ceil(differentiated_s / (chunk * dt))))
     carry, _ = jax.lax.scan(lambda c, _: (run_chunk(gains, c), None), carry, None,
                             length=n_diff)
     if n_diff < n_chunks:

@@ -265,26 +265,40 @@ def simulate(bundle: ModelBundle, gains: Gains, ic: TargetInitialState, *,
     gradient stays informative where a command reaches its limit; below 0.9 of every
     limit the smooth saturation is the identity and the rollout equals `Rollout`'s.
     """
+    duration = bundle.scenario.simulation.duration if duration is None else duration
+    run_chunk, carry, n_chunks, _ = chunk_runner(
+        bundle, ic, duration=duration, chunk_steps=chunk_steps, checkpoint=checkpoint,
+        dtype=dtype, physics=physics, delay_buffer=delay_buffer, saturation=saturation)
+    state, acc = jax.lax.scan(lambda c, _: (run_chunk(gains, c), None), carry, None,
+                              length=n_chunks)[0]
+    return acc, state
+
+
+def chunk_runner(bundle: ModelBundle, ic: TargetInitialState, *, duration: float,
+                 chunk_steps: int | None = None, checkpoint: bool = True, dtype=None,
+                 physics: Physics | None = None, delay_buffer: int | None = None,
+                 saturation: str = "smooth"):
+    """What a pure single-environment rollout scans: (run_chunk(gains, carry) -> carry,
+    the initial carry (SimState, Accumulators), the number of chunks, steps per chunk).
+    `run_chunk` is under `jax.checkpoint` when `checkpoint`. Shared by `simulate` and the
+    tuner's truncated rollout, which scan the same chunks with different gradients."""
     s = bundle.scenario
     dtype = dtype or jnp.result_type(float)
-    duration = s.simulation.duration if duration is None else duration
     total_steps, chunk, n_chunks = time_chunks(s, duration, chunk_steps, None)
     body = chunk_body(bundle, chunk, None, saturation=saturation)
     template = make_template(bundle, dtype)
     thresholds = signal_thresholds(s, dtype)
     total = jnp.asarray(total_steps, jnp.int32)
 
-    def run_chunk(carry, _):
+    def run_chunk(gains, carry):
         state, acc = carry
         state, acc, _ = body(gains, state, acc, template, thresholds, total, physics)
-        return (state, acc), None
+        return state, acc
 
     if checkpoint:
         run_chunk = jax.checkpoint(run_chunk)
-    carry = (initial_state(bundle, ic, dtype, delay_buffer),
-             initial_accumulators(s, dtype))
-    (state, acc), _ = jax.lax.scan(run_chunk, carry, None, length=n_chunks)
-    return acc, state
+    carry = (initial_state(bundle, ic, dtype, delay_buffer), initial_accumulators(s, dtype))
+    return run_chunk, carry, n_chunks, chunk
 
 
 def _cast_physics(physics: Physics | None, dtype, on_device: bool = True):

@@ -69,18 +69,9 @@ def gains_of(space: GainSpace, flat: np.ndarray, fixed: Gains) -> Gains:
     """The numpy Gains batch (n, ...) of flat log gains (n, P); untuned gains from
     `fixed` (one unbatched set)."""
     flat = np.asarray(flat, np.float64)
-    decode = jax.vmap(lambda x: space.decode(_unflatten_jnp(space, x), fixed))
+    decode = jax.vmap(lambda x: space.decode(space.unflatten(x), fixed))
     with jax.default_device(jax.devices("cpu")[0]):
         return jax.device_get(decode(jnp.asarray(flat)))
-
-
-def _unflatten_jnp(space: GainSpace, x):
-    n_imp = 6 * (space.n_arms if space.per_arm else 1)
-    imp = x[:n_imp]
-    params = {"log_impedance": imp.reshape(space.n_arms, 6) if space.per_arm else imp}
-    if space.tune_base_pd:
-        params["log_base_pd"] = x[n_imp:]
-    return params
 
 
 def gains_row(gains: Gains, i: int = 0) -> dict[str, float]:

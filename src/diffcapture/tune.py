@@ -77,7 +77,7 @@ class TuneResult:
     def gains_at(self, start: int, iteration: int) -> Gains:
         """The full Gains (tuned and fixed fields) of one start at one iteration."""
         flat = self.history["params"][iteration, start]
-        params = _unflatten(self.space, flat)
+        params = self.space.unflatten(np.asarray(flat))
         fixed = jax.tree_util.tree_map(lambda x: np.asarray(x)[start], self.starts)
         return jax.device_get(self.space.decode(params, fixed))
 
@@ -109,15 +109,6 @@ class TuneResult:
                 row["diverged"] = bool(h["diverged"][k, i])
                 out.append(row)
         return out
-
-
-def _unflatten(space: GainSpace, flat: np.ndarray) -> dict:
-    n_imp = 6 * (space.n_arms if space.per_arm else 1)
-    imp = np.asarray(flat[:n_imp])
-    params = {"log_impedance": imp.reshape(space.n_arms, 6) if space.per_arm else imp}
-    if space.tune_base_pd:
-        params["log_base_pd"] = np.asarray(flat[n_imp:])
-    return params
 
 
 class Tuner:
