@@ -291,9 +291,9 @@ class Actuators:
     - `limits`: True clips every command at its limit inside the step (a smooth
       saturation when gradients are taken, see `actuation`) and judges requirement 6.
       False (the default) leaves them unlimited, the paper's idealisation: Section 3.1
-      gives no limits, and Table 2's sets with small virtual masses ask for up to 3.4
-      times the limits below at the impact (28 of its 35 sets exceed them, measured on
-      the 60 s grid), so a reproduction of the paper runs without them and the jobs
+      gives no limits, and Table 2's sets ask for up to 3.8 times the limits below
+      (28 of its 35 sets exceed them on the 60 s grid,
+      docs/results/table2-actuator-limits-cpu/), so a reproduction of the paper runs without them and the jobs
       that ask what flight hardware can do (`--set actuators.limits=true`: robust
       tuning, Monte-Carlo dispersions) switch them on.
     - `base_force_limit` 100 N per body axis and `base_torque_limit` 100 N m: a
