@@ -155,7 +155,8 @@ def main(argv=None) -> dict:
     from diffcapture import (PopulationEvaluator, Scenario, TuneOptions, Tuner,
                              build_model, cma_es, gains_of, gains_row,
                              make_gains, random_params, random_search, search_space,
-                             SEARCH_SPACES, table3_layout, table3_pass_counts)
+                             SEARCH_SPACES, layout_feasible, table3_layout,
+                             table3_pass_counts)
 
     spaces = [s for s in args.spaces.split(",") if s]
     methods = [m for m in args.methods.split(",") if m]
@@ -267,7 +268,9 @@ def main(argv=None) -> dict:
         "verdict": {"layout": "Table 3 (30 cells)", "saturation": "clip",
                     "duration_s": args.verdict_duration or scenario.simulation.duration,
                     "wall_s": verdict_s,
-                    "scenario_default_pass_count": int(counts[-1])},
+                    "scenario_default_pass_count": int(counts[-1]),
+                    # Cells that one-sided contact could capture at all, any gains.
+                    "impulse_bound_feasible_count": int(layout_feasible(scenario).sum())},
         "budget_s": args.budget_s, "methods": entries, "truncation_check": checks,
         "args": vars(args)}
     out = Path(args.out)

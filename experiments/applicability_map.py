@@ -45,7 +45,7 @@ def main() -> None:
                             cache_dir=f"{args.out}/chunks", progress=ProgressBar("map"))
     out = Path(args.out)
     write_applicability_outputs(res, base, out, stem="map")
-    plot_maps(res, out)
+    plot_maps(res, out, base)
     passed = res.cube(res.evaluation.passed)
     for g, label in enumerate(res.labels):
         print(f"{label}: {int(passed[g].sum())} of {passed[g].size} initial states pass")

@@ -19,7 +19,7 @@ PACKAGE = ROOT / "src" / "diffcapture"
 LAYERS = (
     "errors", "outputs", "pytree", "scenario", "scenario_io", "tune_options",
     "mjx_compat", "mjcf", "jacobians", "physics", "actuation", "contact", "control",
-    "signals", "conditions", "step", "stages", "rollout",
+    "signals", "conditions", "envelope", "step", "stages", "rollout",
     "requirements", "cost", "evaluation",
     "gains_io", "grids", "chunk_store", "progress", "batch", "sweep", "objective", "tune",
     "search", "nominal", "dispersions", "montecarlo", "calibration", "calibration_analysis",

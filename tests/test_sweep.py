@@ -28,6 +28,7 @@ from diffcapture.conditions import (TABLE3_RATES_DEG_S, TABLE3_SPEEDS_CM_S, tabl
                                     target_states)
 from diffcapture.errors import (EmptyRangeError, InvalidGainError, NegativeGainError,
                                 UnknownColumnError)
+from diffcapture.envelope import layout_feasible
 from diffcapture.evaluation import evaluate
 from diffcapture.gains_io import (GAIN_COLUMNS, gains_batch, gains_toml_text,
                                   scenario_with_gains, tables_from_row)
@@ -277,6 +278,15 @@ def test_table3_layout(scenario, tmp_path):
     assert [r.split("|")[1].strip() for r in body] == ["2.5", "5", "7.5", "10", "12.5"]
     assert all(len(r.strip("|").split("|")) == 7 for r in body)
     assert md[head + 7] == ""
+    # Cells outside the impulse bound carry a dagger, and the count line names how many
+    # the bound allows (envelope.layout_feasible, 20 of 30 for the default pose).
+    feasible = layout_feasible(scenario, lay)[0]
+    daggers = np.array([[c.strip().endswith("†") for c in r.strip("|").split("|")[1:]]
+                        for r in body])
+    np.testing.assert_array_equal(daggers, ~feasible)
+    assert f"the impulse bound allows {int(feasible.sum())} of them" in md[head + 8]
+    summary = json.loads((tmp_path / "table3_summary.json").read_text())
+    assert summary["n_feasible"] == int(feasible.sum()) == 20
     rows = (tmp_path / "table3.csv").read_text().splitlines()
     header = rows[0].split(",")
     cells = [dict(zip(header, r.split(","))) for r in rows[1:]]

@@ -24,6 +24,7 @@ _PUBLIC = {
     "TargetInitialState": "conditions", "target_states": "conditions",
     "ApplicabilityLayout": "conditions", "table3_layout": "conditions",
     "fine_layout": "conditions", "ic_grid": "conditions", "ic_samples": "conditions",
+    "ImpulseBound": "envelope", "layout_feasible": "envelope",
     "Rollout": "rollout", "RolloutResult": "rollout", "simulate": "rollout",
     "physics_step": "step", "SimState": "step",
     "Physics": "physics", "ContactParams": "physics", "ActuatorParams": "physics",

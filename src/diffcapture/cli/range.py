@@ -101,7 +101,8 @@ def run(args) -> int:
               f"hold time {scenario.requirements.hold_time:g} s")
     summary = write_applicability_outputs(res, scenario, out, stem="table3")
     for label, n in summary["n_passed"].items():
-        print(f"{label}: {n} of {summary['n_states']} Table 3 cells pass")
+        print(f"{label}: {n} of {summary['n_states']} Table 3 cells pass (the impulse bound "
+              f"allows {summary['n_feasible']} for any gains)")
     print(f"wrote {out / 'table3.md'}, {out / 'table3.csv'}")
     if args.fine:
         layout = fine_layout(args.fine[0], args.fine[1], args.directions, args.direction_span)
@@ -121,6 +122,6 @@ def run(args) -> int:
             fine.evaluation = without_judging(fine.evaluation, ("hold",))
         write_applicability_outputs(fine, scenario, out, stem="map")
         record_files(out / name for name in MAP_FILES)
-        written = plot_maps(fine, out)
+        written = plot_maps(fine, out, scenario)
         print("wrote " + ", ".join(str(p) for p in [out / "map.csv", *written]))
     return 0

@@ -12,13 +12,19 @@ import matplotlib.pyplot as plt  # noqa: E402  (after the non-interactive backen
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap, TwoSlopeNorm  # noqa: E402
 
+from diffcapture.conditions import HEAD_ON_DEG  # noqa: E402
+from diffcapture.envelope import ImpulseBound  # noqa: E402
+from diffcapture.scenario import Scenario  # noqa: E402
 from diffcapture.sweep import ApplicabilityResult, min_margin  # noqa: E402
 
 
-def plot_maps(res: ApplicabilityResult, out: Path) -> list[Path]:
+def plot_maps(res: ApplicabilityResult, out: Path,
+              scenario: Scenario | None = None) -> list[Path]:
     """Heatmaps of the verdict and of the smallest requirement margin, one panel per gain
     set (rows) and velocity direction (columns); margin 0 (the threshold) drawn as a
-    contour."""
+    contour. With the scenario, the head-on panels also show the impulse bound
+    (`envelope`): to the right of the dashed line no gains can capture the target."""
+    bound = ImpulseBound.of(scenario) if scenario is not None else None
     lay = res.layout
     passed = res.cube(res.evaluation.passed).astype(float)
     margin = res.cube(min_margin(res.evaluation))
@@ -46,6 +52,12 @@ def plot_maps(res: ApplicabilityResult, out: Path) -> list[Path]:
                     if len(speeds) > 1 and len(rates) > 1:
                         ax.contour(rates, speeds, data, levels=[0.0], colors="k",
                                    linewidths=1.0)
+                if bound is not None and lay.directions_deg[d] == HEAD_ON_DEG:
+                    fine = np.linspace(extent[2], extent[3], 50)
+                    ax.plot(bound.rate_limit_deg_s(fine), fine, "k--", linewidth=1.2,
+                            label="impulse bound")
+                    ax.set_xlim(extent[0], extent[1])
+                    ax.legend(loc="lower right", fontsize=7)
                 ax.set_xlabel("target initial rate ω0 (deg/s)")
                 ax.set_ylabel("target initial speed V0 (cm/s)")
                 ax.set_title(f"{res.labels[g]}, direction {lay.directions_deg[d]:g} deg",

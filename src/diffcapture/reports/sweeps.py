@@ -11,6 +11,7 @@ import numpy as np
 
 from diffcapture.conditions import HEAD_ON_DEG
 from diffcapture.control import IMPEDANCE_FIELDS
+from diffcapture.envelope import layout_feasible
 from diffcapture.evaluation import Evaluation
 from diffcapture.outputs import remove_written
 from diffcapture.gains_io import GAIN_COLUMNS, gains_toml_text, tables_from_row
@@ -198,9 +199,11 @@ def applicability_rows(res: ApplicabilityResult) -> list[dict[str, Any]]:
     return out
 
 
-def table3_markdown(res: ApplicabilityResult) -> str:
+def table3_markdown(res: ApplicabilityResult, feasible: np.ndarray | None = None) -> str:
     """Table 3's layout per gain set and direction: rows V0, columns omega0, ✓ / ✗ with the
-    numbers of the failed requirements."""
+    numbers of the failed requirements; with `feasible` ((directions, speeds, rates) bool,
+    `envelope.layout_feasible`), cells that the impulse bound rules out for any gains are
+    marked † and counted."""
     lay = res.layout
     passed = res.cube(res.evaluation.passed)
     idx = np.arange(len(res.evaluation.passed)).reshape(passed.shape)
@@ -221,13 +224,24 @@ def table3_markdown(res: ApplicabilityResult) -> str:
                 cells = []
                 for ri in range(len(lay.rates_deg_s)):
                     i = idx[g, di, si, ri]
-                    cells.append("✓" if passed[g, di, si, ri]
-                                 else f"✗ {_failed(res.evaluation, i)}".rstrip())
+                    cell = ("✓" if passed[g, di, si, ri]
+                            else f"✗ {_failed(res.evaluation, i)}".rstrip())
+                    if feasible is not None and not feasible[di, si, ri]:
+                        cell += " †"
+                    cells.append(cell)
                 out.append(f"| {speed:g} | " + " | ".join(cells) + " |")
             n_ok = int(passed[g, di].sum())
-            out += ["", f"{n_ok} of {passed[g, di].size} initial states pass.", ""]
+            line = f"{n_ok} of {passed[g, di].size} initial states pass"
+            if feasible is not None:
+                line += (f"; the impulse bound allows {int(feasible[di].sum())} of them "
+                         f"(†: ruled out for any gains)")
+            out += ["", line + ".", ""]
     out.append("✗ n,m: the numbers of the Section 4.1 requirements not met (1 contact "
                "force, 2 distance, 3 base motion, 4 target motion, 5 hold, 6 actuators).")
+    if feasible is not None:
+        out.append("†: one-sided plate contact cannot take out this spin while leaving the "
+                   "target's speed within its limit, whatever the gains "
+                   "(`diffcapture.envelope`: I (|w0| - w_max) > (L + mu d) m (V0 + v_max)).")
     out += _not_judged_note(res.evaluation)
     return "\n".join(out) + "\n"
 
@@ -238,7 +252,8 @@ def write_applicability_outputs(res: ApplicabilityResult, scenario: Scenario,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / f"{stem}.csv", csv_text(applicability_rows(res)))
-    write_text(out / f"{stem}.md", table3_markdown(res))
+    feasible = layout_feasible(scenario, res.layout)
+    write_text(out / f"{stem}.md", table3_markdown(res, feasible))
     steps = int(round(res.run.result.duration / scenario.simulation.dt))
     passed = res.cube(res.evaluation.passed)
     summary = {
@@ -247,6 +262,8 @@ def write_applicability_outputs(res: ApplicabilityResult, scenario: Scenario,
         "gain_sets": dict(zip(res.labels, res.gain_sets)),
         "n_passed": {l: int(passed[g].sum()) for g, l in enumerate(res.labels)},
         "n_states": len(res.layout),
+        # States that one-sided contact could capture at all (envelope.ImpulseBound).
+        "n_feasible": int(feasible.sum()),
         "n_diverged": int(res.evaluation.diverged.sum()),
         "not_judged": list(res.evaluation.not_judged),
         "duration_s": res.run.result.duration,

@@ -1,0 +1,93 @@
+"""The impulse bound of one-sided capture (diffcapture.envelope): its geometry against C
+MuJoCo's placement of the plates, its algebra on hand-computed cases, and the impulse
+that a real rollout's contacts deliver against the moment arm it assumes."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from diffcapture.conditions import TargetInitialState, table3_layout
+from diffcapture.control import make_gains
+from diffcapture.envelope import ImpulseBound, layout_feasible
+from diffcapture.scenario import Scenario
+
+
+def test_lever_arms_match_the_compiled_model(scenario, bundle):
+    """The plates' offsets from the target's centre of mass equal C MuJoCo's placement at
+    t = 0 (forward kinematics of the same numbers: rounding only, 1e-12 m)."""
+    m = bundle.mj_model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    target_com_y = d.xipos[bundle.layout.target_body, 1]
+    plates = [d.xpos[int(b), 1] - target_com_y for b in bundle.layout.plate_bodies]
+    bound = ImpulseBound.of(scenario)
+    np.testing.assert_allclose(bound.lever_arms, plates, atol=1e-12)
+    tb = bundle.layout.target_body
+    geom = int(np.flatnonzero(m.geom_bodyid == tb)[0])
+    face_x = d.geom_xpos[geom, 0] - m.geom_size[geom, 0]  # the target box's -x face
+    assert bound.face_distance == pytest.approx(d.xipos[tb, 0] - face_x, abs=1e-12)
+
+
+def test_bound_by_hand():
+    """A symmetric pose: feasible exactly up to I (w0 - w_max) = (L + mu d) m (v0 + v_max),
+    for either spin sign, and friction adds mu d to the moment arm."""
+    b = ImpulseBound(mass=100.0, inertia=50.0, lever_arms=(0.9, -0.9), plate_half_height=0.1,
+                     face_distance=2.0, friction=0.0, max_speed=0.01, max_rate=0.001)
+    v0 = 0.04  # approach speed, m/s
+    limit = b.max_rate + 1.0 * b.mass * (v0 + b.max_speed) / b.inertia  # 0.101 rad/s
+    assert b.feasible(-v0, 0.0, limit * (1 - 1e-9))
+    assert not b.feasible(-v0, 0.0, limit * (1 + 1e-9))
+    assert b.feasible(-v0, 0.0, -limit * (1 - 1e-9))
+    assert not b.feasible(-v0, 0.0, -limit * (1 + 1e-9))
+    assert math.degrees(limit) == pytest.approx(float(b.rate_limit_deg_s(v0 * 100)), rel=1e-12)
+    rough = dataclasses.replace(b, friction=0.25)
+    assert rough.moment_arm(1.0) == pytest.approx(1.0 + 0.25 * 2.0)
+    assert rough.feasible(-v0, 0.0, limit * 1.4)
+    # A receding target gets no impulse: only a spin already within w_max is feasible.
+    assert b.feasible(0.02, 0.0, 0.0009) and not b.feasible(0.02, 0.0, 0.0011)
+
+
+def test_one_sided_pose_stops_only_one_spin_sign():
+    """With both plates on the +y side nothing can slow a negative spin."""
+    b = ImpulseBound(mass=100.0, inertia=50.0, lever_arms=(1.0, 0.5), plate_half_height=0.0,
+                     face_distance=2.0, friction=0.0, max_speed=0.01, max_rate=0.001)
+    assert b.feasible(-0.04, 0.0, 0.05)
+    assert not b.feasible(-0.04, 0.0, -0.05)
+
+
+def test_table3_cells_of_the_default_scenario():
+    """Default pose, no friction: the rows' rate limits are 0.94, 1.68, 2.42, 3.17 and
+    3.91 deg/s, so 1 + 3 + 4 + 6 + 6 = 20 of the 30 cells are feasible; a lever arm made
+    longer or a rougher plate only adds cells."""
+    s = Scenario()
+    feasible = layout_feasible(s, table3_layout())
+    assert feasible.shape == (1, 5, 6)
+    assert feasible.sum(axis=-1).tolist() == [[1, 3, 4, 6, 6]]
+    rough = s.replace(contact=dataclasses.replace(s.contact, friction=0.2))
+    assert layout_feasible(rough).sum() > 20
+    assert np.all(layout_feasible(rough) >= feasible)
+
+
+def test_contact_impulses_respect_the_moment_arm(bundle, simulate_short, scenario):
+    """Through the impact of a fast-spinning target (5 cm/s, 3 deg/s), the target's change
+    of angular momentum is at most the normal impulse times the bound's moment arm
+    (widened by how far the face turns over the horizon); the normal impulse is > 0.
+    The rollout reaches the arm: the contact sits at the plate's outer edge here."""
+    ic = TargetInitialState.from_speed_rate(5.0, 3.0, dtype=np.float64)
+    _, state = simulate_short(make_gains(scenario), ic)
+    v = np.asarray(state.qvel)[np.asarray(bundle.layout.target_dofs)]
+    m, inertia = scenario.target.mass, scenario.target.inertia
+    normal_impulse = m * (v[0] - float(ic.vx))
+    spin_impulse = inertia * (v[2] - float(ic.rate))
+    assert normal_impulse > 1.0  # the impact happened (about 35 N for tenths of a second)
+    bound = ImpulseBound.of(scenario)
+    turn = abs(float(ic.rate)) * 0.3 * scenario.target.target_side  # face travel, m
+    arm = max(bound.moment_arm(1.0), bound.moment_arm(-1.0))
+    assert abs(spin_impulse) <= (arm + turn) * normal_impulse
+    # The edge of the plate is reached (so the half height belongs in the bound).
+    assert abs(spin_impulse) > (arm - scenario.plate.height / 2) * normal_impulse
