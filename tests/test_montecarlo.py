@@ -24,7 +24,8 @@ import pytest
 from scipy import special
 
 from diffcapture.cli import main as cli_main
-from diffcapture.dispersions import (Samples, draw_samples, load_spec, spec_from_dict)
+from diffcapture.dispersions import (Samples, draw_samples, load_spec, noise_seeds,
+                                     spec_from_dict)
 from diffcapture.errors import ScenarioError
 from diffcapture.gains_io import default_gain_tables, read_gain_tables
 from diffcapture.montecarlo import (Z95, half_width_table, paired_difference_interval,
@@ -127,6 +128,20 @@ def test_same_seed_same_samples_and_streams_per_parameter(scenario):
                               a.values["target.mass"])
 
 
+def test_noise_seeds_are_a_function_of_seed_and_sample(scenario):
+    """Sample i's noise seed depends on (spec seed, i) alone: not on N, nor on what the
+    spec disperses; samples get different seeds, other spec seeds other ones."""
+    mass = {"distribution": "normal", "std": 100.0}
+    a = draw_samples(_spec(scenario, target__mass=mass), scenario, 50)
+    b = draw_samples(spec_from_dict({"seed": 7}, scenario), scenario, 20)
+    seeds = np.asarray(a.physics.noise.seed)
+    assert seeds.dtype == np.int32 and np.all(seeds >= 0)
+    np.testing.assert_array_equal(seeds, noise_seeds(7, 50))
+    np.testing.assert_array_equal(np.asarray(b.physics.noise.seed), seeds[:20])
+    assert len(np.unique(seeds)) == 50
+    assert not np.array_equal(noise_seeds(8, 50), seeds)
+
+
 BAD_SPECS = [
     ({"target": {"mass": {"distribution": "normal", "std": 1.0}}}, "seed: missing"),
     ({"seed": -1}, "seed = -1"),
@@ -183,7 +198,7 @@ def test_the_shipped_spec_loads(scenario):
     from diffcapture.dispersions import default_spec_path
 
     spec = load_spec(default_spec_path(), scenario)
-    assert len(spec.dispersed()) == 16
+    assert len(spec.dispersed()) == 28
     s = draw_samples(spec, scenario, 100)
     assert np.all(np.asarray(s.physics.target_mass) > 0)
 
@@ -254,7 +269,13 @@ OFF_NOMINAL = {
     "motion": {"speed_cm_s": 6.0, "direction_deg": 177.0, "rate_deg_s": 1.3},
     "contact": {"friction": 0.05, "stiffness": 8.0e5},
     "noise": {"base_x_m": 0.004, "base_y_m": -0.003, "base_attitude_deg": 0.03,
-              "endpoint_x_m": 0.001, "endpoint_y_m": -0.0015, "endpoint_angle_deg": 0.05},
+              "endpoint_x_m": 0.001, "endpoint_y_m": -0.0015, "endpoint_angle_deg": 0.05,
+              "base_x_std_m": 0.002, "base_y_std_m": 0.001, "base_attitude_std_deg": 0.02,
+              "base_vx_std_m_s": 0.002, "base_vy_std_m_s": 0.001,
+              "base_rate_std_deg_s": 0.01, "endpoint_x_std_m": 0.002,
+              "endpoint_y_std_m": 0.001, "endpoint_angle_std_deg": 0.2,
+              "endpoint_vx_std_m_s": 0.002, "endpoint_vy_std_m_s": 0.001,
+              "endpoint_rate_std_deg_s": 0.2},
     "controller": {"delay_steps": 1},
 }
 
@@ -304,6 +325,10 @@ def test_worst_sample_file_reproduces_the_sample(mc, tmp_path, short_scenario):
     s = load_scenario(folder / entry["file"])
     assert s.simulation.duration == DURATION
     assert s.controller.delay_steps == 1 and s.controller.base_measurement_bias[0] == 0.004
+    # the sample's white noise: its standard deviations (SI) and its own seed
+    assert s.controller.base_pose_noise[:2] == (0.002, 0.001)
+    assert s.controller.endpoint_rate_noise[2] == pytest.approx(math.radians(0.2), rel=1e-15)
+    assert s.controller.noise_seed == int(mc.samples.physics.noise.seed[1])
     _, _, ev_file, _ = run_nominal(s, read_gain_tables(folder / "gains.toml", s))
     _assert_same(ev, 1, ev_file, 0)
     expected = json.loads((folder / "expected.json").read_text())
@@ -341,7 +366,9 @@ def test_command_writes_every_file(tmp_path, mc):
     assert summary["n_samples"] == 2 and summary["seed"] == 16
     assert summary["spec"]["seed"] == 16 and summary["device"]["backend"] == "cpu"
     rows = (out / "samples.csv").read_text().splitlines()
-    assert len(rows) == 3 and "target.mass" in rows[0] and "J" in rows[0].split(",")
+    header = rows[0].split(",")
+    assert len(rows) == 3 and "target.mass" in header and "J" in header
+    assert "noise.endpoint_rate_std_deg_s" in header and "noise_seed" in header
     assert len(list((out / "worst" / "scenario").glob("rank1_sample*.toml"))) == 1
     for name in ("README.md", "spec.toml", "histograms.png", "success_vs_parameters.png"):
         assert (out / name).stat().st_size > 0, name

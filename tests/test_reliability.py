@@ -85,8 +85,9 @@ def _bad_values(kind):
             "str": ("1", "true", '"nonsense"', "nan", '["penalty"]')}[kind]
 
 
-# Integer fields for which 0 is a valid value (no delay), so "0" is not a bad one there.
-ZERO_ALLOWED = {"controller.delay_steps"}
+# Integer fields for which 0 is a valid value (no delay; the default noise seed), so "0"
+# is not a bad one there.
+ZERO_ALLOWED = {"controller.delay_steps", "controller.noise_seed"}
 SCALAR_CASES = [(f"{s}.{k}", v) for s, k, kind in _scenario_fields()
                 for v in _bad_values(kind)
                 if not (v == "0" and f"{s}.{k}" in ZERO_ALLOWED)]
@@ -105,6 +106,9 @@ TUPLE_CASES = [
     ("contact.solimp", "[0.9, 0.95, 0.0]"), ("contact.solimp", "[0.9, false, 0.001]"),
     ("contact.solimp", "[0.9, 0.95, nan]"), ("contact.solimp", '"0.9 0.95 0.001"'),
     ("cost.reference_scales", "[1.0, 2.0]"), ("cost.relevance", "[1, 1, 1, 1, 1, 1, nan]"),
+    ("controller.base_pose_noise", "[-0.001, 0.0, 0.0]"),
+    ("controller.endpoint_rate_noise", "[0.0, 0.0]"),
+    ("controller.base_rate_noise", "[0.0, inf, 0.0]"),
     ("cost.reference_scales", "[0.05, 0.03, 10, 10, 10, 0.005, 0.0]"),
     ("arms.links", "[]"), ("arms.links", "[{ mass = 1.0 }]"), ("arms.links", "3"),
     ("arms.links", "[{ mass = 1e-300, length = 1.0, inertia_about_joint = 1.0 }]"),

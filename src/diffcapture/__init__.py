@@ -30,6 +30,7 @@ _PUBLIC = {
     "default_physics": "physics", "stack_physics": "physics",
     "broadcast_physics": "physics", "replace_physics": "physics",
     "scenario_with_physics": "physics", "actuator_arrays": "physics",
+    "MeasurementNoise": "measurement",
     "signal_names": "signals", "actuator_names": "signals",
     "REQUIREMENTS": "requirements", "requirement_margins": "requirements",
     "COST_TERMS": "cost", "cost_eq15": "cost",

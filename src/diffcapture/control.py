@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from diffcapture.jacobians import point_jacobian, point_jacobian_dot
+from diffcapture.measurement import noise_draw
 from diffcapture.mjcf import ModelBundle
 from diffcapture.mjx_compat import mjx
 from diffcapture.physics import Plant, scenario_plant
@@ -95,7 +96,8 @@ class ControlInputs:
     H (nv, nv), bias (nv,) = qfrc_bias, passive (nv,) = qfrc_passive, J_ll (n_arms, 3, nv)
     the last-link endpoint Jacobians (x, y, angle rows), Jdot_qdot (n_arms, 3) = J'_ll Q',
     e_ll (n_arms, 3) and edot_ll (n_arms, 3) the endpoint errors, A_el (n_arms, 3),
-    e_B (3,) and edot_B (3,) the base errors, base_angle the base attitude (rad).
+    e_B (3,) and edot_B (3,) the base errors, base_angle the base attitude (rad). The
+    errors and the attitude are as measured (any bias and noise of the plant included).
     """
 
     H: jax.Array
@@ -146,10 +148,11 @@ def endpoint_jacobians(bundle: ModelBundle, d: mjx.Data):
     return jnp.stack(Js), jnp.stack(Jdqs)
 
 
-def control_inputs(bundle: ModelBundle, d: mjx.Data,
-                   plant: Plant | None = None) -> ControlInputs:
+def control_inputs(bundle: ModelBundle, d: mjx.Data, plant: Plant | None = None,
+                   step=0) -> ControlInputs:
     """Reads ControlInputs from MJX data after fwd_position and fwd_velocity, for the
-    plant's model and desired pose (default: the scenario's).
+    plant's model and desired pose (default: the scenario's), at physics step `step`
+    (int32, may be traced: it keys the measurement noise, if the plant has any).
 
     A_el: the plate's spring-damper pushes the last link along its own axis with the
     force -qfrc_passive[plate] (= k s + c s'), through the endpoint, so its moment is zero;
@@ -166,16 +169,23 @@ def control_inputs(bundle: ModelBundle, d: mjx.Data,
     spring_push = d.qfrc_passive[lay.plate_dofs]  # generalized force on the plate slide
     A_el = jnp.concatenate([spring_push[:, None] * axis, jnp.zeros_like(spring_push)[:, None]], -1)
     e_ll, e_B = X - X0, d.qpos[lay.base_dofs]
-    # Measured poses: the true ones plus the plant's constant measurement biases (none
-    # by default, when nothing is added).
+    edot_ll, edot_B = J @ d.qvel, d.qvel[lay.base_dofs]
+    # Measured states: the true ones plus the plant's constant biases (poses) and white
+    # noise (poses and velocities); without either (the default) nothing is added. The
+    # base attitude that rotates the base forces is the measured one.
     if plant.endpoint_measurement_bias is not None:
         e_ll = e_ll + jnp.asarray(plant.endpoint_measurement_bias, e_ll.dtype)
     if plant.base_measurement_bias is not None:
         e_B = e_B + jnp.asarray(plant.base_measurement_bias, e_B.dtype)
+    if plant.measurement_noise is not None:
+        pose_B, rate_B, pose_ll, rate_ll = noise_draw(plant.measurement_noise, step,
+                                                      e_B.dtype)
+        e_B, edot_B = e_B + pose_B, edot_B + rate_B
+        e_ll, edot_ll = e_ll + pose_ll, edot_ll + rate_ll
     return ControlInputs(
         H=H, bias=d.qfrc_bias, passive=d.qfrc_passive, J_ll=J, Jdot_qdot=Jdq,
-        e_ll=e_ll, edot_ll=J @ d.qvel, A_el=A_el,
-        e_B=e_B, edot_B=d.qvel[lay.base_dofs], base_angle=e_B[2],
+        e_ll=e_ll, edot_ll=edot_ll, A_el=A_el,
+        e_B=e_B, edot_B=edot_B, base_angle=e_B[2],
     )
 
 

@@ -15,12 +15,16 @@ A parameter the spec leaves out keeps the scenario's value (`fixed`). The parame
 (`PARAMETERS`, units in the names where not SI) are the target's mass, inertia and
 centre-of-mass offset (x, y), its initial speed, velocity direction and spin, the contact
 law's friction and stiffness, constant biases of the measured base pose and endpoint
-poses (each arm drawn independently; `scenario.Controller`), and the exchange delay in
-whole steps (`fixed` or `uniform` over the integers low..high, both included).
+poses (each arm drawn independently; `scenario.Controller`), the standard deviations of
+the white noise on the measured base and endpoint poses and velocities (one value for
+both arms), and the exchange delay in whole steps (`fixed` or `uniform` over the integers
+low..high, both included).
 
 Each parameter draws from its own stream, numpy's PCG64 seeded by (seed, the parameter's
 index in PARAMETERS), so a sample's mass is the same whatever else the spec disperses,
-and the same seed gives the same samples on every machine.
+and the same seed gives the same samples on every machine. Each sample's noise is keyed
+by its own `noise_seed`, a function of (seed, sample index) alone (`noise_seeds`), which
+the sample's scenario file records with the standard deviations.
 """
 
 from __future__ import annotations
@@ -72,6 +76,31 @@ PARAMETERS: dict[str, tuple[str, str]] = {
     "controller.delay_steps": ("exchange delay (whole physics steps)", "integer"),
 }
 PER_ARM = ("noise.endpoint_x_m", "noise.endpoint_y_m", "noise.endpoint_angle_deg")
+# The white noise's standard deviations: parameter -> (what it is, its unit, the
+# Controller field and component it sets); the deg units are radians in the field.
+NOISE_STD = {
+    "noise.base_x_std_m": ("measured base x", "m", "base_pose_noise", 0),
+    "noise.base_y_std_m": ("measured base y", "m", "base_pose_noise", 1),
+    "noise.base_attitude_std_deg": ("measured base attitude", "deg", "base_pose_noise", 2),
+    "noise.base_vx_std_m_s": ("measured base x velocity", "m/s", "base_rate_noise", 0),
+    "noise.base_vy_std_m_s": ("measured base y velocity", "m/s", "base_rate_noise", 1),
+    "noise.base_rate_std_deg_s": ("measured base attitude rate", "deg/s", "base_rate_noise",
+                                  2),
+    "noise.endpoint_x_std_m": ("measured endpoint x", "m", "endpoint_pose_noise", 0),
+    "noise.endpoint_y_std_m": ("measured endpoint y", "m", "endpoint_pose_noise", 1),
+    "noise.endpoint_angle_std_deg": ("measured last-link angle", "deg",
+                                     "endpoint_pose_noise", 2),
+    "noise.endpoint_vx_std_m_s": ("measured endpoint x velocity", "m/s",
+                                  "endpoint_rate_noise", 0),
+    "noise.endpoint_vy_std_m_s": ("measured endpoint y velocity", "m/s",
+                                  "endpoint_rate_noise", 1),
+    "noise.endpoint_rate_std_deg_s": ("measured last-link angle rate", "deg/s",
+                                      "endpoint_rate_noise", 2),
+}
+PARAMETERS.update({name: (f"std of the white noise on the {what} ({unit}), per update",
+                          "non_negative") for name, (what, unit, _, _) in NOISE_STD.items()})
+# The stream of the samples' noise seeds (far from any parameter's index).
+NOISE_SEED_STREAM = 2**20
 
 
 @dataclass(frozen=True)
@@ -129,6 +158,8 @@ def nominal_values(s: Scenario) -> dict[str, float]:
         "noise.endpoint_y_m": ctl.endpoint_measurement_bias[0][1],
         "noise.endpoint_angle_deg": math.degrees(ctl.endpoint_measurement_bias[0][2]),
         "controller.delay_steps": ctl.delay_steps,
+        **{name: (math.degrees if unit.startswith("deg") else float)(getattr(ctl, field)[k])
+           for name, (_, unit, field, k) in NOISE_STD.items()},
     }
 
 
@@ -287,7 +318,7 @@ def draw_samples(spec: DispersionSpec, scenario: Scenario, n: int) -> Samples:
             values[name] = draw(dist, rng, shape)
     _check_drawn(values, scenario)
     return Samples(n=n, seed=spec.seed, values=values,
-                   physics=_physics_batch(values, scenario, n),
+                   physics=_physics_batch(values, scenario, n, spec.seed),
                    ics=target_states(values["motion.direction_deg"],
                                      values["motion.speed_cm_s"],
                                      values["motion.rate_deg_s"]),
@@ -311,8 +342,26 @@ def _check_drawn(values: Mapping[str, np.ndarray], scenario: Scenario) -> None:
                                 f"{half:.4g} m)")
 
 
-def _physics_batch(values: Mapping[str, np.ndarray], scenario: Scenario, n: int) -> Physics:
+def noise_seeds(seed: int, n: int) -> np.ndarray:
+    """The noise seeds of samples 0..n-1 (int32 in [0, 2^31)): sample i's from
+    SeedSequence(seed, spawn_key=(NOISE_SEED_STREAM, i)) alone, so it does not depend on
+    n or on what the spec disperses."""
+    return np.array([np.random.SeedSequence(seed, spawn_key=(NOISE_SEED_STREAM, i))
+                     .generate_state(1)[0] >> 1 for i in range(n)], np.int32)
+
+
+def _noise_std(values: Mapping[str, np.ndarray], field: str) -> np.ndarray:
+    """(n, 3) standard deviations (SI, radians) of one Controller noise field."""
+    parts = {k: (np.deg2rad(values[name]) if unit.startswith("deg") else values[name])
+             for name, (_, unit, f, k) in NOISE_STD.items() if f == field}
+    return np.stack([parts[k] for k in range(3)], -1)
+
+
+def _physics_batch(values: Mapping[str, np.ndarray], scenario: Scenario, n: int,
+                   seed: int) -> Physics:
     p = broadcast_physics(default_physics(scenario), n)
+    n_arms = scenario.arms.n_arms
+    per_arm = lambda std: np.repeat(std[:, None], n_arms, axis=1)  # noqa: E731
     base_bias = np.stack([values["noise.base_x_m"], values["noise.base_y_m"],
                           np.deg2rad(values["noise.base_attitude_deg"])], -1)
     endpoint_bias = np.stack([values["noise.endpoint_x_m"], values["noise.endpoint_y_m"],
@@ -323,11 +372,17 @@ def _physics_batch(values: Mapping[str, np.ndarray], scenario: Scenario, n: int)
         contact_friction=values["contact.friction"],
         contact_stiffness=values["contact.stiffness"],
         delay_steps=values["controller.delay_steps"].astype(np.int32),
-        base_measurement_bias=base_bias, endpoint_measurement_bias=endpoint_bias)
+        base_measurement_bias=base_bias, endpoint_measurement_bias=endpoint_bias,
+        noise_base_pose_std=_noise_std(values, "base_pose_noise"),
+        noise_base_rate_std=_noise_std(values, "base_rate_noise"),
+        noise_endpoint_pose_std=per_arm(_noise_std(values, "endpoint_pose_noise")),
+        noise_endpoint_rate_std=per_arm(_noise_std(values, "endpoint_rate_noise")),
+        noise_seed=noise_seeds(seed, n))
 
 
 def sample_row(samples: Samples, i: int) -> dict[str, float]:
-    """Sample i's drawn values as a flat row (per-arm values as name[arm])."""
+    """Sample i's drawn values as a flat row (per-arm values as name[arm]), then its
+    noise seed."""
     row = {}
     for name, v in samples.values.items():
         if v.ndim == 2:
@@ -335,4 +390,5 @@ def sample_row(samples: Samples, i: int) -> dict[str, float]:
                 row[f"{name}[{k + 1}]"] = float(v[i, k])
         else:
             row[name] = float(v[i]) if v.dtype.kind == "f" else int(v[i])
+    row["noise_seed"] = int(np.asarray(samples.physics.noise.seed)[i])
     return row

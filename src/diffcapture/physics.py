@@ -7,7 +7,9 @@ and centre-of-mass offset, the contact law's parameters, the plates' spring-damp
 arms' pose at t = 0 (joint angles and mounting points, which set the lever arm of the
 contact points about the target's centre of mass), the controller's exchange with the
 plant (a zero-order hold and a delay, as in a co-simulation), the actuators' limits
-and lag, and constant biases of the poses the controller measures. Each leaf is an array with an optional leading batch axis.
+and lag, constant biases of the poses the controller measures and the standard deviations
+and key of the white noise on its measurements (`measurement`). Each leaf is an array
+with an optional leading batch axis.
 
 Inside the jitted step, `plant_of(bundle, physics)` writes them into a copy of the MJX
 model (`body_mass`, `body_inertia`, `body_ipos`, `body_pos`, `body_quat`,
@@ -26,13 +28,15 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from diffcapture.errors import ScenarioError
+from diffcapture.measurement import (MeasurementNoise, check_noise, constant_noise,
+                                     controller_noise, default_noise)
 from diffcapture.mjcf import ModelBundle
 from diffcapture.mjx_compat import mjx
 from diffcapture.pytree import pytree_dataclass
@@ -80,7 +84,8 @@ class Physics:
     computed; actuators (ActuatorParams); base_measurement_bias (3,) (x m, y m,
     attitude rad) and endpoint_measurement_bias (n_arms, 3) (x m, y m, angle rad): what
     the controller's measured base and endpoint poses add to the true ones
-    (scenario.Controller).
+    (scenario.Controller); noise (measurement.MeasurementNoise): the white noise on
+    those measurements.
     """
 
     target_mass: jax.Array
@@ -96,6 +101,7 @@ class Physics:
     actuators: ActuatorParams
     base_measurement_bias: jax.Array
     endpoint_measurement_bias: jax.Array
+    noise: MeasurementNoise
 
 
 def actuator_arrays(s: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -127,7 +133,8 @@ def default_physics(s: Scenario) -> Physics:
         delay_steps=np.asarray(s.controller.delay_steps, np.int32),
         actuators=ActuatorParams(limits=limits, lag=lag),
         base_measurement_bias=f64(s.controller.base_measurement_bias),
-        endpoint_measurement_bias=f64(s.controller.endpoint_measurement_bias))
+        endpoint_measurement_bias=f64(s.controller.endpoint_measurement_bias),
+        noise=default_noise(s.controller, s.arms.n_arms))
 
 
 def stack_physics(items: list[Physics]) -> Physics:
@@ -142,17 +149,14 @@ def broadcast_physics(physics: Physics, n: int) -> Physics:
 
 
 def replace_physics(physics: Physics, **values: Any) -> Physics:
-    """Physics with fields replaced; `contact_<name>` and `actuator_<name>` address the
-    nested ContactParams and ActuatorParams fields."""
-    contact = {k[len("contact_"):]: v for k, v in values.items() if k.startswith("contact_")}
-    actuators = {k[len("actuator_"):]: v for k, v in values.items()
-                 if k.startswith("actuator_")}
-    top = {k: v for k, v in values.items()
-           if not k.startswith(("contact_", "actuator_"))}
-    if contact:
-        top["contact"] = physics.contact.replace(**contact)
-    if actuators:
-        top["actuators"] = physics.actuators.replace(**actuators)
+    """Physics with fields replaced; `contact_<name>`, `actuator_<name>` and `noise_<name>`
+    address the fields of contact (ContactParams), actuators and noise."""
+    nested = {"contact": "contact_", "actuators": "actuator_", "noise": "noise_"}
+    top = {k: v for k, v in values.items() if not k.startswith(tuple(nested.values()))}
+    for field, prefix in nested.items():
+        inner = {k[len(prefix):]: v for k, v in values.items() if k.startswith(prefix)}
+        if inner:
+            top[field] = getattr(physics, field).replace(**inner)
     return physics.replace(**top)
 
 
@@ -172,9 +176,17 @@ def _leaf(physics: Physics, name: str) -> np.ndarray:
     return np.asarray(value)
 
 
-def check_physics(physics: Physics, bundle: ModelBundle) -> int:
-    """Refuses physics the step cannot simulate, naming the field; returns the largest
-    delay in the batch (the length the command buffer needs)."""
+class CompileChoices(NamedTuple):
+    """What of a Physics batch the compiled program depends on beyond its values: the
+    command buffer's length (the largest delay) and whether any element has measurement
+    noise (if none has, the step draws no random numbers)."""
+    delay_buffer: int
+    noise_on: bool
+
+
+def check_physics(physics: Physics, bundle: ModelBundle) -> CompileChoices:
+    """Refuses physics the step cannot simulate, naming the field; returns the choices
+    the compiled program depends on (CompileChoices)."""
     s = bundle.scenario
     if s.contact.law != "penalty" and not _is_default(physics, s):
         raise ScenarioError("physics varied per element needs contact.law = 'penalty': "
@@ -216,7 +228,8 @@ def check_physics(physics: Physics, bundle: ModelBundle) -> int:
     if s.controller.period_steps != 1 and not np.all(hold == s.controller.period_steps):
         raise ScenarioError("physics.hold_steps varies per element only with "
                             "controller.period_steps = 1 (the step then holds the command)")
-    return int(delay.max()) if delay.size else 0
+    noise_on = check_noise(physics.noise, n_arms)
+    return CompileChoices(int(delay.max()) if delay.size else 0, noise_on)
 
 
 def _is_default(physics: Physics, s: Scenario) -> bool:
@@ -248,6 +261,7 @@ class Plant:
     delay_steps: Any  # () int
     base_measurement_bias: Any = None  # (3,); None: measured = true (no work)
     endpoint_measurement_bias: Any = None  # (n_arms, 3); None: measured = true
+    measurement_noise: Any = None  # MeasurementNoise; None: no noise (no random numbers)
 
 
 def _bias_constant(value) -> np.ndarray | None:
@@ -266,7 +280,8 @@ def scenario_plant(bundle: ModelBundle) -> Plant:
                  dof_damping=bundle.mj_model.dof_damping, actuator_limits=limits,
                  actuator_lag=lag, hold_steps=ctl.period_steps, delay_steps=ctl.delay_steps,
                  base_measurement_bias=_bias_constant(ctl.base_measurement_bias),
-                 endpoint_measurement_bias=_bias_constant(ctl.endpoint_measurement_bias))
+                 endpoint_measurement_bias=_bias_constant(ctl.endpoint_measurement_bias),
+                 measurement_noise=constant_noise(ctl, bundle.scenario.arms.n_arms))
 
 
 def _quat_z(angle):
@@ -288,8 +303,9 @@ def plate_front_x(s: Scenario, joint_angles, mount_points):
     return jnp.max(centre + corner)
 
 
-def physics_plant(bundle: ModelBundle, physics: Physics) -> Plant:
-    """The plant of one (unbatched, traced) Physics element."""
+def physics_plant(bundle: ModelBundle, physics: Physics, noise_on: bool = False) -> Plant:
+    """The plant of one (unbatched, traced) Physics element; its measurement noise only
+    when `noise_on` (static: CompileChoices.noise_on of the batch)."""
     s, lay, mj = bundle.scenario, bundle.layout, bundle.mj_model
     m = bundle.mjx_model
     dtype = physics.target_mass.dtype
@@ -328,12 +344,15 @@ def physics_plant(bundle: ModelBundle, physics: Physics) -> Plant:
                  actuator_lag=physics.actuators.lag, hold_steps=physics.hold_steps,
                  delay_steps=physics.delay_steps,
                  base_measurement_bias=physics.base_measurement_bias,
-                 endpoint_measurement_bias=physics.endpoint_measurement_bias)
+                 endpoint_measurement_bias=physics.endpoint_measurement_bias,
+                 measurement_noise=physics.noise if noise_on else None)
 
 
-def plant_of(bundle: ModelBundle, physics: Physics | None) -> Plant:
-    """The plant of one element: the scenario's own when physics is None."""
-    return scenario_plant(bundle) if physics is None else physics_plant(bundle, physics)
+def plant_of(bundle: ModelBundle, physics: Physics | None, noise_on: bool = False) -> Plant:
+    """The plant of one element: the scenario's own when physics is None (its noise
+    from the scenario's constants), else physics_plant(bundle, physics, noise_on)."""
+    return (scenario_plant(bundle) if physics is None
+            else physics_plant(bundle, physics, noise_on))
 
 
 def scenario_with_physics(s: Scenario, physics: Physics) -> Scenario:
@@ -376,5 +395,6 @@ def scenario_with_physics(s: Scenario, physics: Physics) -> Scenario:
             s.controller, period_steps=int(p.hold_steps), delay_steps=int(p.delay_steps),
             base_measurement_bias=tuple(float(v) for v in p.base_measurement_bias),
             endpoint_measurement_bias=tuple(tuple(float(v) for v in row)
-                                            for row in p.endpoint_measurement_bias)),
+                                            for row in p.endpoint_measurement_bias),
+            **controller_noise(p.noise)),
         actuators=actuators)

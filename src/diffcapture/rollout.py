@@ -8,10 +8,15 @@ Section 4.1 and Eq. 16 need is accumulated inside the scan (`Accumulators`), so 
 batch never stores trajectories; decimated signal logs are kept only when asked.
 
 Each element may carry its own physics (`physics.Physics`), in the same compiled program.
+Two things about a physics batch are decided on the host before compiling
+(`physics.CompileChoices`): the length of the command buffer (the largest delay) and
+whether any element has measurement noise; each is static, so a batch without delays or
+noise pays nothing for them.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -25,8 +30,9 @@ from jax.sharding import NamedSharding, PartitionSpec
 from diffcapture.actuation import SATURATIONS
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import Gains
+from diffcapture.measurement import default_noise, noise_is_on
 from diffcapture.mjcf import ModelBundle
-from diffcapture.physics import Physics, check_physics, plant_of
+from diffcapture.physics import CompileChoices, Physics, check_physics, plant_of
 from diffcapture.scenario import Scenario
 from diffcapture.signals import (ACCUMULATOR_FIELDS, SIGNAL_INDEX, Accumulators, accumulate,
                                  initial_accumulators, signal_thresholds)
@@ -37,10 +43,11 @@ def chunk_body(bundle: ModelBundle, n_steps_chunk: int, log_every: int | None, *
                saturation: str = "clip", unroll: int = 1):
     """The per-environment chunk: `n_steps_chunk` steps from (state, acc).
 
-    Returns f(gains, state, acc, template, thresholds, total_steps, physics=None) ->
-    (state, acc, log), with log a dict of decimated signals when `log_every` is set, else
-    None. With `physics` (one element's Physics), the plant is built from it and the
-    controller's hold is its traced `hold_steps` (controller.period_steps must be 1).
+    Returns f(gains, state, acc, template, thresholds, total_steps, physics=None,
+    noise_on=False) -> (state, acc, log), with log a dict of decimated signals when
+    `log_every` is set, else None. With `physics` (one element's Physics), the plant is
+    built from it, its measurement noise drawn only when `noise_on` (a Python bool), and
+    the controller's hold is its traced `hold_steps` (controller.period_steps must be 1).
     `unroll`: controller periods per iteration of the scan (lax.scan's unroll).
     """
     period = bundle.scenario.controller.period_steps
@@ -67,8 +74,9 @@ def chunk_body(bundle: ModelBundle, n_steps_chunk: int, log_every: int | None, *
             state = state.replace(step=new.step)
         return (state, acc), sig
 
-    def run(gains, state, acc, template, thresholds, total_steps, physics=None):
-        plant = plant_of(bundle, physics)
+    def run(gains, state, acc, template, thresholds, total_steps, physics=None,
+            noise_on=False):
+        plant = plant_of(bundle, physics, noise_on)
         traced_hold = physics is not None
 
         def periods(carry, _):
@@ -159,9 +167,13 @@ class Rollout:
                                                              self.log_every)
         self.chunk_steps = chunk
         self.mesh = mesh
-        body = jax.vmap(chunk_body(bundle, chunk, self.log_every, saturation=saturation,
-                                   unroll=unroll),
-                        in_axes=(0, 0, 0, None, None, None, 0))
+        run = chunk_body(bundle, chunk, self.log_every, saturation=saturation, unroll=unroll)
+
+        def body(gains, state, acc, template, thresholds, total, physics, noise_on):
+            return jax.vmap(functools.partial(run, noise_on=noise_on),
+                            in_axes=(0, 0, 0, None, None, None, 0))(
+                gains, state, acc, template, thresholds, total, physics)
+
         dt = self.dtype
 
         def start(ics, delay_buffer):
@@ -169,8 +181,9 @@ class Rollout:
             acc = jax.vmap(lambda _: initial_accumulators(s, dt))(ics.vx)
             return state, acc
 
+        # noise_on (argument 7) is static: one compiled chunk with noise, one without.
         if mesh is None:
-            self._chunk = jax.jit(body)
+            self._chunk = jax.jit(body, static_argnums=7)
             self._start = jax.jit(start, static_argnums=1)
         else:
             # Batch axis split over the mesh's "batch" axis; model template and thresholds
@@ -179,17 +192,18 @@ class Rollout:
             replicated = NamedSharding(mesh, PartitionSpec())
             self._chunk = jax.jit(body, in_shardings=(batch, batch, batch, replicated,
                                                       replicated, replicated, batch),
-                                  out_shardings=batch)
+                                  out_shardings=batch, static_argnums=7)
             self._start = jax.jit(start, static_argnums=1, in_shardings=batch,
                                   out_shardings=batch)
         self._template = make_template(bundle, self.dtype)
         self._thresholds = signal_thresholds(s, self.dtype)
 
-    def _delay_buffer(self, physics: Physics | None) -> int:
-        """Commands the state keeps for the delay: the scenario's delay, or the largest
-        delay of a physics batch (checked on the host first)."""
+    def _choices(self, physics: Physics | None) -> CompileChoices:
+        """The command buffer's length and the noise switch: the scenario's delay (its
+        plant's noise is constant, decided in `physics.scenario_plant`), or those of a
+        physics batch, checked on the host first."""
         if physics is None:
-            return self.bundle.scenario.controller.delay_steps
+            return CompileChoices(self.bundle.scenario.controller.delay_steps, False)
         return check_physics(physics, self.bundle)
 
     def seconds_per_step(self, gains: Gains, ics: TargetInitialState,
@@ -198,10 +212,11 @@ class Rollout:
         first compiles, and the compiled chunk is then reused by the real run)."""
         cast = lambda x: np.asarray(x, self.dtype)  # noqa: E731
         gains, ics = jax.tree_util.tree_map(cast, gains), jax.tree_util.tree_map(cast, ics)
+        choices = self._choices(physics)
         physics = _cast_physics(physics, self.dtype)
-        state, acc = self._start(ics, self._delay_buffer(physics))
+        state, acc = self._start(ics, choices.delay_buffer)
         args = (gains, state, acc, self._template, self._thresholds,
-                jnp.asarray(self.total_steps, jnp.int32), physics)
+                jnp.asarray(self.total_steps, jnp.int32), physics, choices.noise_on)
         jax.block_until_ready(self._chunk(*args))
         t0 = time.perf_counter()
         jax.block_until_ready(self._chunk(*args))
@@ -216,9 +231,9 @@ class Rollout:
             (lambda x: np.asarray(x, self.dtype))
         gains = jax.tree_util.tree_map(cast, gains)
         ics = jax.tree_util.tree_map(cast, ics)
-        delay_buffer = self._delay_buffer(physics)
+        choices = self._choices(physics)
         physics = _cast_physics(physics, self.dtype, self.mesh is None)
-        state, acc = self._start(ics, delay_buffer)
+        state, acc = self._start(ics, choices.delay_buffer)
         if self.mesh is None:
             # MJX commits its data to a device, so the chunk's outputs are committed; an
             # uncommitted first carry would make the second chunk compile again.
@@ -228,7 +243,7 @@ class Rollout:
         total = jnp.asarray(self.total_steps, jnp.int32)
         for c in range(self.n_chunks):
             state, acc, log = self._chunk(gains, state, acc, self._template,
-                                          self._thresholds, total, physics)
+                                          self._thresholds, total, physics, choices.noise_on)
             if log is not None:
                 logs.append(jax.device_get(log))
             if progress is not None:
@@ -253,7 +268,8 @@ class Rollout:
 def simulate(bundle: ModelBundle, gains: Gains, ic: TargetInitialState, *,
              duration: float | None = None, chunk_steps: int | None = None,
              checkpoint: bool = True, dtype=None, physics: Physics | None = None,
-             delay_buffer: int | None = None, saturation: str = "smooth"):
+             delay_buffer: int | None = None, noise_on: bool | None = None,
+             saturation: str = "smooth"):
     """One environment's full rollout as a single pure, differentiable function.
 
     Scans over chunks (each under `jax.checkpoint` when `checkpoint`, so reverse mode
@@ -261,14 +277,18 @@ def simulate(bundle: ModelBundle, gains: Gains, ic: TargetInitialState, *,
     Use inside jit / grad / vmap; for host-side progress and big batches use `Rollout`.
     `physics`: one element's Physics (traced values allowed, so gradients with respect
     to a physical parameter work), with `delay_buffer` >= its delay_steps (default: the
-    scenario's delay). The actuators saturate smoothly by default (`actuation`), so the
-    gradient stays informative where a command reaches its limit; below 0.9 of every
-    limit the smooth saturation is the identity and the rollout equals `Rollout`'s.
+    scenario's delay) and `noise_on` whether its measurement noise is drawn (default:
+    whether any of its standard deviations is non-zero when they are concrete values,
+    else whether the scenario's are). The actuators saturate smoothly by default
+    (`actuation`), so the gradient stays informative where a command reaches its limit;
+    below 0.9 of every limit the smooth saturation is the identity and the rollout
+    equals `Rollout`'s.
     """
     duration = bundle.scenario.simulation.duration if duration is None else duration
     run_chunk, carry, n_chunks, _ = chunk_runner(
         bundle, ic, duration=duration, chunk_steps=chunk_steps, checkpoint=checkpoint,
-        dtype=dtype, physics=physics, delay_buffer=delay_buffer, saturation=saturation)
+        dtype=dtype, physics=physics, delay_buffer=delay_buffer, noise_on=noise_on,
+        saturation=saturation)
     state, acc = jax.lax.scan(lambda c, _: (run_chunk(gains, c), None), carry, None,
                               length=n_chunks)[0]
     return acc, state
@@ -277,7 +297,7 @@ def simulate(bundle: ModelBundle, gains: Gains, ic: TargetInitialState, *,
 def chunk_runner(bundle: ModelBundle, ic: TargetInitialState, *, duration: float,
                  chunk_steps: int | None = None, checkpoint: bool = True, dtype=None,
                  physics: Physics | None = None, delay_buffer: int | None = None,
-                 saturation: str = "smooth"):
+                 noise_on: bool | None = None, saturation: str = "smooth"):
     """What a pure single-environment rollout scans: (run_chunk(gains, carry) -> carry,
     the initial carry (SimState, Accumulators), the number of chunks, steps per chunk).
     `run_chunk` is under `jax.checkpoint` when `checkpoint`. Shared by `simulate` and the
@@ -289,16 +309,30 @@ def chunk_runner(bundle: ModelBundle, ic: TargetInitialState, *, duration: float
     template = make_template(bundle, dtype)
     thresholds = signal_thresholds(s, dtype)
     total = jnp.asarray(total_steps, jnp.int32)
+    if noise_on is None:
+        noise_on = _default_noise_on(s, physics)
 
     def run_chunk(gains, carry):
         state, acc = carry
-        state, acc, _ = body(gains, state, acc, template, thresholds, total, physics)
+        state, acc, _ = body(gains, state, acc, template, thresholds, total, physics,
+                             noise_on)
         return state, acc
 
     if checkpoint:
         run_chunk = jax.checkpoint(run_chunk)
     carry = (initial_state(bundle, ic, dtype, delay_buffer), initial_accumulators(s, dtype))
     return run_chunk, carry, n_chunks, chunk
+
+
+def _default_noise_on(s: Scenario, physics: Physics | None) -> bool:
+    """Whether one element's noise is drawn when the caller does not say: from the
+    physics' standard deviations if they are concrete, else from the scenario's."""
+    if physics is not None:
+        try:
+            return noise_is_on(jax.tree_util.tree_map(np.asarray, physics.noise))
+        except jax.errors.TracerArrayConversionError:
+            pass
+    return noise_is_on(default_noise(s.controller, s.arms.n_arms))
 
 
 def _cast_physics(physics: Physics | None, dtype, on_device: bool = True):

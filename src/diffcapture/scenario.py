@@ -268,9 +268,26 @@ class Controller:
     - `base_measurement_bias` (x m, y m, attitude rad) and `endpoint_measurement_bias`
       (one (x m, y m, angle rad) per arm): constant errors of the base and last-link
       endpoint poses the controller measures (its position errors and the attitude that
-      maps base forces to the body frame read true value + bias; velocities, H and J are
-      the true ones). Zero: the paper's perfect measurements; a calibration or navigation
+      maps base forces to the body frame read true value + bias; velocities (but for the
+      noise below), H and J are the true ones). Zero: the paper's perfect measurements; a calibration or navigation
       error is constant over a 60 s capture, which the Monte-Carlo dispersions draw.
+    - `base_pose_noise` (x m, y m, attitude rad), `base_rate_noise` (m/s, m/s, rad/s),
+      `endpoint_pose_noise` (x m, y m, angle rad) and `endpoint_rate_noise` (m/s, m/s,
+      rad/s): standard deviations of zero-mean Gaussian white noise on the measured base
+      pose and velocity and on each arm's measured last-link endpoint pose and velocity,
+      drawn afresh at every controller update and added on top of the biases (the
+      endpoint values are shared by both arms, whose draws are independent). The
+      measured attitude, noise included, is also the one that maps base forces to the
+      body frame; H, J and the plates' spring force stay the true ones. The draw is a
+      pure function of (`noise_seed`, step index): a rollout is deterministic, does not
+      depend on how it is cut into chunks, and its gradient passes through the additive
+      noise unchanged. Zero (the default): the paper's perfect measurements, and the
+      step's program is the one without noise. For scale, not from the paper: relative
+      navigation with a camera or lidar at ~1 m range estimates positions to the
+      millimetre and angles to ~0.1 deg; star trackers fused with gyros give the base
+      attitude to ~0.01 deg and its rate to ~0.001-0.01 deg/s; filtered velocity
+      estimates are good to mm/s.
+    - `noise_seed`: the integer in [0, 2^31 - 1] that keys the noise.
     """
 
     variant: str = "paper"
@@ -281,6 +298,11 @@ class Controller:
     base_measurement_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     endpoint_measurement_bias: tuple[tuple[float, float, float], ...] = (
         (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    base_pose_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    base_rate_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    endpoint_pose_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    endpoint_rate_noise: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    noise_seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -431,6 +453,8 @@ MAX_SOLVER_ITERATIONS = 1000
 # Longest simulated time a scenario may ask for (a day): longer runs are refused here,
 # and the command line's step budget refuses far shorter ones unless asked.
 MAX_DURATION = 86400.0
+# The measurement noise is keyed by jax.random.key of an int32 (Physics.noise.seed).
+MAX_NOISE_SEED = 2**31 - 1
 
 # The virtual masses divide Eq. 6, so they must be > 0; every damping, stiffness and PD
 # gain may be 0 (that term switched off) but not negative.
@@ -644,6 +668,17 @@ def validate(s: Scenario) -> None:
     for row in ctl.endpoint_measurement_bias:
         for v in row:
             _finite("controller.endpoint_measurement_bias", v)
+    noise_units = {"base_pose_noise": "x m, y m, attitude rad",
+                   "base_rate_noise": "m/s, m/s, rad/s",
+                   "endpoint_pose_noise": "x m, y m, angle rad",
+                   "endpoint_rate_noise": "m/s, m/s, rad/s"}
+    for name, units in noise_units.items():
+        value = getattr(ctl, name)
+        _numbers(f"controller.{name}", value, 3,
+                 f"three standard deviations >= 0 ({units})")
+        for v in value:
+            _non_negative(f"controller.{name}", v)
+    _integer("controller.noise_seed", ctl.noise_seed, 0, MAX_NOISE_SEED)
     sim = s.simulation
     require(is_finite(sim.dt) and MIN_DT <= sim.dt <= MAX_DT,
             "simulation.dt", f"a number in [{MIN_DT:g}, {MAX_DT:g}] s (the plate spring's "

@@ -247,6 +247,20 @@ FIELD_DOCS: dict[str, tuple[str, str, str]] = {
     "controller.endpoint_measurement_bias": ("m, m, rad", "constant error of each measured "
                                              "endpoint pose (x, y, angle), per arm",
                                              "choice: none (perfect sensing) [Controller]"),
+    "controller.base_pose_noise": ("m, m, rad", "std of the white noise on the measured "
+                                   "base pose (x, y, attitude), per controller update",
+                                   "choice: none (perfect sensing) [Controller]"),
+    "controller.base_rate_noise": ("m/s, m/s, rad/s", "std of the white noise on the "
+                                   "measured base velocity (x, y, attitude rate)",
+                                   "choice: none (perfect sensing) [Controller]"),
+    "controller.endpoint_pose_noise": ("m, m, rad", "std of the white noise on each "
+                                       "measured endpoint pose (x, y, angle), both arms",
+                                       "choice: none (perfect sensing) [Controller]"),
+    "controller.endpoint_rate_noise": ("m/s, m/s, rad/s", "std of the white noise on each "
+                                       "measured endpoint velocity (x, y, angle rate)",
+                                       "choice: none (perfect sensing) [Controller]"),
+    "controller.noise_seed": ("-", "key of the measurement noise (a pure function of seed "
+                              "and step)", "choice: 0 [Controller]"),
     "actuators.limits": ("-", "commands saturate at the limits below (false: unlimited)",
                          "choice: off, as in the paper [Actuators]"),
     "actuators.base_force_limit": ("N", "base thrust per body axis",

@@ -152,18 +152,19 @@ def physics_step(bundle, template, gains: Gains, state: SimState, update_control
     Returns the new state and this instant's signal vector. When `update_control` is
     False the previous command is held (zero-order hold between controller updates);
     it may be a traced bool (a per-element hold). `saturation`: "clip" or "smooth"
-    (`actuation`).
+    (`actuation`). An update's measurement noise (if the plant has any) is keyed by
+    `state.step`.
     """
     plant = plant or scenario_plant(bundle)
     d = _data_at(plant, template, state)
     xfrc, plate_forces, gaps = _contact(bundle, plant, d)
     if isinstance(update_control, bool):
-        command = (controls(gains, control_inputs(bundle, d, plant), bundle, plant)
-                   if update_control else state.ctrl)
+        command = (controls(gains, control_inputs(bundle, d, plant, state.step), bundle,
+                            plant) if update_control else state.ctrl)
     else:
         command = jnp.where(update_control,
-                            controls(gains, control_inputs(bundle, d, plant), bundle, plant),
-                            state.ctrl)
+                            controls(gains, control_inputs(bundle, d, plant, state.step),
+                                     bundle, plant), state.ctrl)
     delivered, pending, loads = _actuate(bundle, plant, state, command, saturation)
     d = _finish_step(bundle, plant, d, delivered, xfrc)
     if plate_forces is None:

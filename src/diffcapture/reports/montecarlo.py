@@ -83,15 +83,15 @@ sample run with every gain set ({sets}) in one batch, on {device}.
   the difference in success probability with Newcombe's paired (hybrid score) 95 %
   interval from the same samples (`differences`). Also the seed, the spec, N, the
   duration and the device.
-- `samples.csv`: one row per sample: its drawn values (per-arm biases as `name[arm]`),
-  then per gain set its verdict, each requirement's verdict and margin, the minimum
-  margin and J.
+- `samples.csv`: one row per sample: its drawn values (per-arm biases as `name[arm]`)
+  and the seed of its measurement noise (`noise_seed`), then per gain set its verdict,
+  each requirement's verdict and margin, the minimum margin and J.
 - `spec.toml`: the dispersion spec as run (with the seed used).
 - `worst/<gain set>/`: `gains.toml` and the samples with the lowest minimum margin as
   scenario files `rank<r>_sample<i>.toml` (the sample's target, contact, measurement
-  biases and delay, its target motion and the run's duration); `diffcapture nominal
-  --scenario rank1_sample<i>.toml --gains gains.toml` reproduces it. `expected.json`
-  holds what each gave here.
+  biases, noise levels and noise seed, delay, its target motion and the run's
+  duration); `diffcapture nominal --scenario rank1_sample<i>.toml --gains gains.toml`
+  reproduces it. `expected.json` holds what each gave here.
 - `{hist}`: histograms of J and of each requirement's margin.
 - `{succ}`: success probability in quantile bins of each dispersed parameter, with
   the bins' Wilson intervals.
