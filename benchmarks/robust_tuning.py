@@ -5,9 +5,11 @@ hybrid, each given the same wall-time budget on one device.
     python benchmarks/robust_tuning.py --duration 2 --verdict-duration 2 --budget-s 40 \\
         --population 6 --starts 2 --ics samples:3 --tag cpu-scale           # CPU scale
 
-Objective, the same for every method: the CVaR at level --alpha (1: the mean) over a set
-of target initial states (--ics: "table3", the 30 cells of Table 3's layout, or
-"samples:N", N states drawn over its ranges) of Eq. 15's J plus the tuner's Section 4.1
+Objective, the same for every method: the CVaR at level --alpha (default 1: the mean) over
+a set of target initial states (--ics: "table3-feasible", the default, the Table 3 cells
+that the impulse bound of `diffcapture.envelope` allows, 20 of 30 at the default pose;
+"table3", all 30; or "samples:N", N states drawn over its ranges) of Eq. 15's J plus the
+tuner's Section 4.1
 penalties, actuator limits on, smooth saturation (`diffcapture.PopulationEvaluator`, the
 `Tuner`'s objective with `alpha`). Search spaces (--spaces): "impedance" (six gains shared
 by the arms), "impedance+pd" (and the four base PD gains) and "per-arm+pd" (six gains per
@@ -54,8 +56,11 @@ def _args(argv=None):
                     help="simulated seconds of the objective (default: the scenario's)")
     ap.add_argument("--verdict-duration", type=float, default=None,
                     help="simulated seconds of the Table 3 verdicts (default: the scenario's)")
-    ap.add_argument("--ics", default="table3", help='"table3" or "samples:N"')
-    ap.add_argument("--alpha", type=float, default=0.25, help="CVaR level over the ICs")
+    ap.add_argument("--ics", default="table3-feasible",
+                    help='"table3-feasible" (the Table 3 cells the impulse bound allows), '
+                         '"table3" (all 30) or "samples:N"')
+    ap.add_argument("--alpha", type=float, default=1.0,
+                    help="CVaR level over the ICs (1: the mean)")
     ap.add_argument("--population", type=int, default=32)
     ap.add_argument("--starts", type=int, default=12)
     ap.add_argument("--lr", type=float, default=0.1, help="Adam's step in log-gain space")
@@ -75,9 +80,10 @@ def _args(argv=None):
               ("--population", args.population >= 2, "an integer >= 2"),
               ("--starts", args.starts >= 1, "an integer >= 1"),
               ("--hybrid-fraction", 0 < args.hybrid_fraction < 1, "0 < f < 1"),
-              ("--ics", args.ics == "table3" or (args.ics.startswith("samples:") and
-                                                args.ics[8:].isdigit() and int(args.ics[8:]) > 0),
-               '"table3" or "samples:N" with N >= 1')]
+              ("--ics", args.ics in ("table3", "table3-feasible")
+               or (args.ics.startswith("samples:") and args.ics[8:].isdigit()
+                   and int(args.ics[8:]) > 0),
+               '"table3-feasible", "table3" or "samples:N" with N >= 1')]
     for name, ok, allowed in checks:
         if not ok:
             ap.exit(2, f"{name}: {getattr(args, name[2:].replace('-', '_'))!r} is out of "
@@ -86,10 +92,19 @@ def _args(argv=None):
 
 
 def _ics(text: str, scenario):
-    from diffcapture import ic_samples, table3_layout, target_states
+    """The objective's initial states. "table3-feasible" leaves out the cells that the
+    impulse bound (`diffcapture.envelope`) rules out for any gains: their penalties
+    cannot be lowered, and in a mean or a CVaR they would outweigh the cells that can."""
+    import jax
 
-    if text == "table3":
-        return target_states(*table3_layout().states())
+    from diffcapture import ic_samples, layout_feasible, table3_layout, target_states
+
+    if text.startswith("table3"):
+        states = target_states(*table3_layout().states())
+        if text == "table3-feasible":
+            keep = layout_feasible(scenario, table3_layout()).ravel()
+            states = jax.tree_util.tree_map(lambda x: x[keep], states)
+        return states
     return ic_samples(int(text.split(":")[1]), seed=1, dtype=np.float64)
 
 
