@@ -35,6 +35,7 @@ objective. Output: robust_tuning-<device>-<date>[-<tag>].json and .png under --o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -187,7 +188,10 @@ def main(argv=None) -> dict:
             print("CMA-ES skipped: evosax is not installed (pip install .[search])")
             methods.remove("CMA-ES")
 
+    # Actuator limits on (the scenario default has them off, as the paper does): the
+    # objective saturates smoothly at them and the verdicts clip at them.
     scenario = Scenario()
+    scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
     bundle = build_model(scenario)
     dev = jax.devices()[0]
     dtype = str(np.dtype(jnp.result_type(float)))
@@ -279,7 +283,8 @@ def main(argv=None) -> dict:
         "jax": jax.__version__, "dtype": dtype, "objective": {
             "aggregate": f"CVaR alpha={args.alpha}", "ics": args.ics, "n_ics": n_ics,
             "duration_s": args.duration or scenario.simulation.duration,
-            "saturation": "smooth", "actuator_limits": "on"},
+            "saturation": "smooth",
+            "actuator_limits": "on" if scenario.actuators.limits else "off"},
         "verdict": {"layout": "Table 3 (30 cells)", "saturation": "clip",
                     "duration_s": args.verdict_duration or scenario.simulation.duration,
                     "wall_s": verdict_s,

@@ -159,6 +159,10 @@ def test_benchmark_json_schema_on_a_tiny_run(tmp_path):
     assert any(f.endswith(".json") for f in files) and any(f.endswith(".png") for f in files)
     saved = json.loads(next(tmp_path.glob("*.json")).read_text())
     assert saved["device"] == result["device"]
+    # The benchmark tunes and judges with the actuators limited (the scenario default is
+    # unlimited) and knows how many Table 3 cells any gains could pass.
+    assert saved["objective"]["actuator_limits"] == "on"
+    assert saved["verdict"]["impulse_bound_feasible_count"] == 20
     assert saved["methods"]
     for m in saved["methods"]:
         for key in ("space", "method", "wall_s", "rollouts", "best_objective",
