@@ -7,13 +7,16 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import mujoco
 import numpy as np
 import pytest
 
 from diffcapture.conditions import TargetInitialState, table3_layout
 from diffcapture.control import make_gains
-from diffcapture.envelope import ImpulseBound, layout_feasible
+from diffcapture.envelope import ImpulseBound, batch_feasible, layout_feasible
+from diffcapture.physics import (default_physics, replace_physics, scenario_with_physics,
+                                stack_physics)
 from diffcapture.scenario import Scenario
 
 
@@ -91,3 +94,24 @@ def test_contact_impulses_respect_the_moment_arm(bundle, simulate_short, scenari
     assert abs(spin_impulse) <= (arm + turn) * normal_impulse
     # The edge of the plate is reached (so the half height belongs in the bound).
     assert abs(spin_impulse) > (arm - scenario.plate.height / 2) * normal_impulse
+
+
+def test_batch_bound_follows_each_elements_physics(scenario):
+    """A physics batch: element 0 the scenario's own, element 1 a heavier-spinning target
+    (inertia x 1.3) with friction 0.1, each at one state inside and one outside its own
+    bound (at 5 cm/s the heavy target's limit is 1.48 deg/s with the friction, 1.30
+    without, so 1.4 deg/s needs it). Each element's verdict equals the bound of the
+    scenario it stands for."""
+    base = default_physics(scenario)
+    heavy = replace_physics(base, target_inertia=np.asarray(1.3 * scenario.target.inertia),
+                            contact_friction=np.asarray(0.1))
+    physics = stack_physics([base, base, heavy, heavy])
+    ics = TargetInitialState.from_speed_rate(np.array([5.0, 2.5, 5.0, 2.5]),
+                                             np.array([1.0, 3.0, 1.4, 1.0]),
+                                             dtype=np.float64)
+    got = batch_feasible(scenario, physics, ics)
+    for i in range(4):
+        element = jax.tree_util.tree_map(lambda a: np.asarray(a)[i], physics)
+        ref = ImpulseBound.of(scenario_with_physics(scenario, element))
+        assert got[i] == ref.feasible(float(ics.vx[i]), 0.0, float(ics.rate[i]))
+    assert got.tolist() == [True, False, True, False]

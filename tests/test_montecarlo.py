@@ -34,6 +34,7 @@ from diffcapture.nominal import run_nominal
 from diffcapture.reports.montecarlo import write_worst
 from diffcapture.requirements import REQUIREMENTS
 from diffcapture.scenario import Scenario
+from diffcapture.envelope import ImpulseBound
 from diffcapture.scenario_io import load_scenario
 
 DURATION = 0.2  # s
@@ -342,6 +343,21 @@ def test_summary_counts(mc):
     for r in REQUIREMENTS:
         assert s["failure_rates"][r]["k"] == int((~ev.met[r]).sum())
     assert s["J"]["n_finite"] + s["J"]["n_not_finite"] == 2
+    # The impulse bound per sample, from the batch's physics, equals the bound of the
+    # sample's own scenario (the file `nominal` reproduces it from).
+    for i in range(2):
+        own = mc.sample_scenario(i)
+        bound = ImpulseBound.of(own)
+        assert bound == ImpulseBound.of_physics(
+            mc.scenario, jax.tree_util.tree_map(lambda a: np.asarray(a)[i],
+                                                mc.samples.physics))
+        tm = own.target_motion
+        assert bool(mc.feasible[i]) == bool(bound.feasible(
+            tm.vx_cm_s / 100, tm.vy_cm_s / 100, math.radians(tm.rate_deg_s)))
+    assert mc.feasible.tolist() == [True, True]
+    assert s["passed_outside_bound"] == 0
+    assert s["success_if_feasible"]["n"] == 2
+    assert mc.summary()["impulse_bound_feasible"]["k"] == 2
 
 
 def test_two_gain_sets_share_the_samples(scenario, mc):

@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import jax
 import numpy as np
 
 from diffcapture.conditions import ApplicabilityLayout, table3_layout, target_states
@@ -75,6 +76,27 @@ class ImpulseBound:
             max_speed=s.requirements.max_target_speed_cm_s / 100,
             max_rate=math.radians(s.requirements.max_target_rate_deg_s))
 
+    @staticmethod
+    def of_physics(s: Scenario, physics) -> "ImpulseBound":
+        """The bound of one (unbatched, numpy) `physics.Physics` element: its target mass,
+        inertia and centre of mass, its pose and its contact friction, on the scenario's
+        geometry and requirements."""
+        lengths = np.array([link.length for link in s.arms.links])
+        phi = np.cumsum(np.asarray(physics.joint_angles, np.float64), axis=-1)
+        end_y = (np.asarray(physics.mount_points, np.float64)[:, 1]
+                 + np.sum(lengths * np.sin(phi), axis=-1))
+        reach = s.spring.rest_length + s.plate.plate_thickness / 2
+        plate_y = end_y + reach * np.sin(phi[:, -1])
+        com_x, com_y = (float(v) for v in np.asarray(physics.target_com))
+        return ImpulseBound(
+            mass=float(physics.target_mass), inertia=float(physics.target_inertia),
+            lever_arms=tuple(float(y) - com_y for y in plate_y),
+            plate_half_height=s.plate.height / 2,
+            face_distance=s.target.target_side / 2 + com_x,
+            friction=float(physics.contact.friction),
+            max_speed=s.requirements.max_target_speed_cm_s / 100,
+            max_rate=math.radians(s.requirements.max_target_rate_deg_s))
+
     def moment_arm(self, spin_sign: float) -> float:
         """Largest moment per unit normal impulse against a spin of this sign (m): a plate
         at +y turns the target clockwise (negative z), one at -y counter-clockwise."""
@@ -114,3 +136,14 @@ def layout_feasible(s: Scenario, layout: ApplicabilityLayout | None = None) -> n
     layout = layout or table3_layout()
     state = target_states(*layout.states())
     return ImpulseBound.of(s).feasible(state.vx, state.vy, state.rate).reshape(layout.shape)
+
+
+def batch_feasible(s: Scenario, physics, ics) -> np.ndarray:
+    """(n,) bool for a batch of Physics elements (leading axis n, numpy) and their target
+    initial states (TargetInitialState, (n,)): each element's own bound."""
+    vx, vy, rate = (np.asarray(a, np.float64) for a in (ics.vx, ics.vy, ics.rate))
+    out = np.empty(vx.shape[0], bool)
+    for i in range(vx.shape[0]):
+        element = jax.tree_util.tree_map(lambda a: np.asarray(a)[i], physics)
+        out[i] = bool(ImpulseBound.of_physics(s, element).feasible(vx[i], vy[i], rate[i]))
+    return out

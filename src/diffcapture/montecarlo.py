@@ -18,6 +18,7 @@ Intervals (95 %):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,7 @@ import numpy as np
 
 from diffcapture.batch import BatchRun, Progress, run_batch
 from diffcapture.dispersions import Samples
+from diffcapture.envelope import batch_feasible
 from diffcapture.evaluation import Evaluation, evaluate
 from diffcapture.gains_io import gains_from_tables
 from diffcapture.physics import scenario_with_physics
@@ -121,15 +123,28 @@ class MonteCarloResult:
     run: BatchRun
     duration: float
 
+    @functools.cached_property
+    def feasible(self) -> np.ndarray:
+        """(n,) bool: the samples that one-sided contact could capture at all
+        (`envelope.batch_feasible`, each sample's own target and initial state)."""
+        return batch_feasible(self.scenario, self.samples.physics, self.samples.ics)
+
     def summary(self) -> dict[str, Any]:
-        """Success probabilities, failure rates, quantiles and differences (JSON-ready)."""
+        """Success probabilities, failure rates, quantiles and differences (JSON-ready).
+        `success_if_feasible` is the success rate among the samples inside the impulse
+        bound; `passed_outside_bound` counts passes outside it, which the bound (a
+        necessary condition) says cannot happen, so anything but 0 flags a fault."""
         sets = {}
+        feasible = self.feasible
         for name, ev in zip(self.names, self.evaluations):
             n = len(ev.passed)
             k = int(ev.passed.sum())
             success = proportion(k, n)
             sets[name] = {
                 "success": success,
+                "success_if_feasible": proportion(int(ev.passed[feasible].sum()),
+                                                  int(feasible.sum())),
+                "passed_outside_bound": int(ev.passed[~feasible].sum()),
                 "half_width_vs_N": half_width_table(success["p"]),
                 "failure_rates": {r: proportion(int((~ev.met[r]).sum()), n)
                                   for r in REQUIREMENTS},
@@ -147,6 +162,7 @@ class MonteCarloResult:
                 diffs.append({"first": self.names[i], "second": self.names[j], **d})
         return {"n_samples": self.samples.n, "seed": self.samples.seed,
                 "duration_s": self.duration, "dispersed": self.samples.dispersed,
+                "impulse_bound_feasible": proportion(int(feasible.sum()), len(feasible)),
                 "gain_sets": sets, "differences": diffs}
 
     def worst(self, set_index: int = 0, k: int = 5) -> np.ndarray:

@@ -28,7 +28,8 @@ def samples_rows(result: MonteCarloResult) -> list[dict[str, Any]]:
     """One row per (sample, gain set): the drawn values, then each set's verdicts."""
     rows = []
     for i in range(result.samples.n):
-        row: dict[str, Any] = {"sample": i, **sample_row(result.samples, i)}
+        row: dict[str, Any] = {"sample": i, **sample_row(result.samples, i),
+                               "impulse_feasible": bool(result.feasible[i])}
         for name, ev in zip(result.names, result.evaluations):
             tag = "" if len(result.names) == 1 else f"{name}:"
             row[f"{tag}passed"] = bool(ev.passed[i])
@@ -81,10 +82,14 @@ sample run with every gain set ({sets}) in one batch, on {device}.
   requirement's failure rate with its Wilson interval, the quantiles of J and of each
   margin (finite values; `n_not_finite` counts the rest), and for each pair of gain sets
   the difference in success probability with Newcombe's paired (hybrid score) 95 %
-  interval from the same samples (`differences`). Also the seed, the spec, N, the
-  duration and the device.
+  interval from the same samples (`differences`). `impulse_bound_feasible` counts the
+  samples that one-sided contact could capture at all (`diffcapture.envelope`), and per
+  gain set `success_if_feasible` is the success rate among them and
+  `passed_outside_bound` the passes outside them (0 unless something is wrong). Also
+  the seed, the spec, N, the duration and the device.
 - `samples.csv`: one row per sample: its drawn values (per-arm biases as `name[arm]`)
-  and the seed of its measurement noise (`noise_seed`), then per gain set its verdict,
+  and the seed of its measurement noise (`noise_seed`), whether the impulse bound allows
+  it (`impulse_feasible`), then per gain set its verdict,
   each requirement's verdict and margin, the minimum margin and J.
 - `spec.toml`: the dispersion spec as run (with the seed used).
 - `worst/<gain set>/`: `gains.toml` and the samples with the lowest minimum margin as
