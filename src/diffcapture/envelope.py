@@ -37,7 +37,7 @@ import jax
 import numpy as np
 
 from diffcapture.conditions import ApplicabilityLayout, table3_layout, target_states
-from diffcapture.mjcf import deployed_geometry
+from diffcapture.physics import default_physics
 from diffcapture.scenario import Scenario
 
 
@@ -62,25 +62,15 @@ class ImpulseBound:
 
     @staticmethod
     def of(s: Scenario) -> "ImpulseBound":
-        geometry = deployed_geometry(s)
-        reach = s.spring.rest_length + s.plate.plate_thickness / 2
-        plate_y = [float(y + reach * math.sin(phi)) for (_, y), phi in
-                   zip(geometry["endpoints"], geometry["last_link_angles"])]
-        com_x, com_y = s.target.com_offset
-        return ImpulseBound(
-            mass=s.target.mass, inertia=s.target.inertia,
-            lever_arms=tuple(y - com_y for y in plate_y),
-            plate_half_height=s.plate.height / 2,
-            face_distance=s.target.target_side / 2 + com_x,
-            friction=s.contact.friction if s.contact.law == "penalty" else 0.0,
-            max_speed=s.requirements.max_target_speed_cm_s / 100,
-            max_rate=math.radians(s.requirements.max_target_rate_deg_s))
+        """The bound of the scenario's own target, pose and contact."""
+        return ImpulseBound.of_physics(s, default_physics(s))
 
     @staticmethod
     def of_physics(s: Scenario, physics) -> "ImpulseBound":
         """The bound of one (unbatched, numpy) `physics.Physics` element: its target mass,
         inertia and centre of mass, its pose and its contact friction, on the scenario's
-        geometry and requirements."""
+        geometry and requirements (the plates' offsets from the same forward kinematics
+        as `mjcf.deployed_geometry`)."""
         lengths = np.array([link.length for link in s.arms.links])
         phi = np.cumsum(np.asarray(physics.joint_angles, np.float64), axis=-1)
         end_y = (np.asarray(physics.mount_points, np.float64)[:, 1]
