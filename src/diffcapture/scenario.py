@@ -269,8 +269,9 @@ class Controller:
       (one (x m, y m, angle rad) per arm): constant errors of the base and last-link
       endpoint poses the controller measures (its position errors and the attitude that
       maps base forces to the body frame read true value + bias; velocities (but for the
-      noise below), H and J are the true ones). Zero: the paper's perfect measurements; a calibration or navigation
-      error is constant over a 60 s capture, which the Monte-Carlo dispersions draw.
+      noise below), H and J are the true ones). Zero: the paper's perfect measurements;
+      a calibration or navigation error is constant over a 60 s capture, which the
+      Monte-Carlo dispersions draw.
     - `base_pose_noise` (x m, y m, attitude rad), `base_rate_noise` (m/s, m/s, rad/s),
       `endpoint_pose_noise` (x m, y m, angle rad) and `endpoint_rate_noise` (m/s, m/s,
       rad/s): standard deviations of zero-mean Gaussian white noise on the measured base
