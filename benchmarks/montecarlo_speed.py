@@ -15,13 +15,10 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 
 def main(argv: list[str] | None = None) -> Path:
@@ -34,7 +31,8 @@ def main(argv: list[str] | None = None) -> Path:
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
     from diffcapture import (ChunkLayout, Scenario, default_gain_tables, default_max_batch,
-                             default_spec_path, draw_samples, load_spec, run_montecarlo)
+                             default_spec_path, draw_samples, load_spec, run_environment,
+                             run_montecarlo)
 
     scenario = Scenario()
     spec = load_spec(default_spec_path(), scenario)
@@ -55,11 +53,7 @@ def main(argv: list[str] | None = None) -> Path:
     steps = result.duration / scenario.simulation.dt
     dev = jax.devices()[0]
     out = {"benchmark": "Monte-Carlo speed: N dispersed samples of the capture",
-           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-           "device": dev.device_kind, "platform": dev.platform,
-           "device_count": jax.device_count(), "host_cpus": os.cpu_count(),
-           "processor": platform.processor(), "jax": jax.__version__,
-           "dtype": str(np.dtype(jax.numpy.result_type(float))),
+           **run_environment(),
            "dt_s": scenario.simulation.dt, "duration_s": result.duration,
            "n_samples": args.n, "seed": spec.seed, "chunks": layout.n_chunks,
            "chunk_size": layout.size,

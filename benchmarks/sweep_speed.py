@@ -11,8 +11,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -36,8 +34,8 @@ def main() -> None:
     ap.add_argument("--max-batch", type=int, default=None)
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
-    from diffcapture import (Scenario, fine_layout, run_applicability, run_grid,
-                             scenario_gains, table2_grid)
+    from diffcapture import (Scenario, fine_layout, run_applicability, run_environment,
+                             run_grid, scenario_gains, table2_grid)
 
     scenario = Scenario()
     grid = table2_grid(scenario)
@@ -67,11 +65,7 @@ def main() -> None:
     print(json.dumps(res["map"]), flush=True)
     dev = jax.devices()[0]
     out = {"benchmark": "sweep speed: Table 2 grid and applicability map",
-           "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-           "device": dev.device_kind, "platform": dev.platform,
-           "device_count": jax.device_count(), "host_cpus": os.cpu_count(),
-           "processor": platform.processor(), "jax": jax.__version__,
-           "dtype": str(np.dtype(jax.numpy.result_type(float))),
+           **run_environment(),
            "dt_s": scenario.simulation.dt,
            "duration_s": args.duration or scenario.simulation.duration, **res}
     path = Path(args.out)

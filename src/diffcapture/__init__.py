@@ -25,6 +25,7 @@ _PUBLIC = {
     "ApplicabilityLayout": "conditions", "table3_layout": "conditions",
     "fine_layout": "conditions", "ic_grid": "conditions", "ic_samples": "conditions",
     "ImpulseBound": "envelope", "layout_feasible": "envelope",
+    "run_environment": "reports.common",
     "Rollout": "rollout", "RolloutResult": "rollout", "simulate": "rollout",
     "physics_step": "step", "SimState": "step",
     "Physics": "physics", "ContactParams": "physics", "ActuatorParams": "physics",

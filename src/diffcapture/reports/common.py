@@ -3,7 +3,10 @@ and the device a result came from."""
 
 from __future__ import annotations
 
+import datetime
 import math
+import os
+import platform
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -43,6 +46,18 @@ def csv_text(rows: list[dict[str, Any]]) -> str:
 
 def csv_cell(s: str) -> str:
     return f'"{s}"' if ("," in s or '"' in s) else s
+
+
+def run_environment() -> dict[str, Any]:
+    """Where and how a benchmark ran, for its JSON: the UTC date and time, the first
+    device's kind and platform, the device count, the host's CPUs and processor, the
+    JAX version and JAX's default float type."""
+    dev = jax.devices()[0]
+    return {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+            "device": dev.device_kind, "platform": dev.platform,
+            "device_count": jax.device_count(), "host_cpus": os.cpu_count(),
+            "processor": platform.processor(), "jax": jax.__version__,
+            "dtype": str(np.dtype(jax.numpy.result_type(float)))}
 
 
 def device_info(n_devices: int) -> dict[str, Any]:
