@@ -15,6 +15,11 @@ penalties, actuator limits on, smooth saturation (`diffcapture.PopulationEvaluat
 by the arms), "impedance+pd" (and the four base PD gains) and "per-arm+pd" (six gains per
 arm and the base PD gains), all in log-gain coordinates inside `diffcapture.space_box`.
 
+--aggregate cells ranks a set by the number of those states it passes first and by the
+CVaR only among sets that pass as many (`diffcapture.cells_objective`): the objective of
+a search for the widest envelope. It is not differentiable, so it runs random search and
+CMA-ES only.
+
 Methods (--methods), each stopped at --budget-s seconds of wall time after compilation
 (no step starts that the last step's time says would end past it):
 - random search: draws of --population log-uniform sets, one batched rollout each;
@@ -62,6 +67,9 @@ def _args(argv=None):
                          '"table3" (all 30) or "samples:N"')
     ap.add_argument("--alpha", type=float, default=1.0,
                     help="CVaR level over the ICs (1: the mean)")
+    ap.add_argument("--aggregate", default="cvar", choices=("cvar", "cells"),
+                    help='"cvar" (J + penalties) or "cells" (states passed first; '
+                         'random search and CMA-ES only)')
     ap.add_argument("--population", type=int, default=32)
     ap.add_argument("--starts", type=int, default=12)
     ap.add_argument("--lr", type=float, default=0.1, help="Adam's step in log-gain space")
@@ -181,6 +189,10 @@ def main(argv=None) -> dict:
         for g in given:
             if g not in allowed:
                 raise SystemExit(f"{flag}: {g!r} is not one of {', '.join(allowed)}")
+    if args.aggregate == "cells":
+        for m in [m for m in methods if m in ("gradient", "hybrid")]:
+            print(f"{m} skipped: --aggregate cells is not differentiable")
+            methods.remove(m)
     if "CMA-ES" in methods:
         try:
             import evosax  # noqa: F401
@@ -205,7 +217,8 @@ def main(argv=None) -> dict:
                               gradient="forward", per_arm=per_arm, tune_base_pd=pd,
                               iterations=1000, schedule="constant",  # the budget stops it
                               chunk_steps=args.chunk_steps)
-        ev = PopulationEvaluator(scenario, space, options, ics, alpha=args.alpha)
+        ev = PopulationEvaluator(scenario, space, options, ics, alpha=args.alpha,
+                                 aggregate=args.aggregate)
         # Compile the forward rollout of a population x ICs batch and the host-side
         # scoring: one untimed evaluation, counted as compilation.
         t0 = time.perf_counter()
@@ -249,6 +262,10 @@ def main(argv=None) -> dict:
             entries.append({"space": space_name, "method": method, "wall_s": tr.wall_s[-1],
                             "rollouts": tr.rollouts[-1], "best_objective": tr.best[-1],
                             "steps": len(tr.wall_s), "compile_s": compile_s,
+                            # objective states passed (smooth saturation) by the best set
+                            "objective_states_passed": (
+                                n_ics - int(tr.best[-1]) if args.aggregate == "cells"
+                                and np.isfinite(tr.best[-1]) else None),
                             "over_budget": tr.wall_s[-1] > args.budget_s,
                             "best_params": tr.best_params.tolist(),
                             "trace": {"wall_s": tr.wall_s, "rollouts": tr.rollouts,
@@ -281,7 +298,9 @@ def main(argv=None) -> dict:
         "platform": dev.platform, "scale": "CPU" if dev.platform == "cpu" else "GPU",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
         "jax": jax.__version__, "dtype": dtype, "objective": {
-            "aggregate": f"CVaR alpha={args.alpha}", "ics": args.ics, "n_ics": n_ics,
+            "aggregate": (f"CVaR alpha={args.alpha}" if args.aggregate == "cvar" else
+                          f"states failed + CVaR/(1 + CVaR), CVaR alpha={args.alpha}"),
+            "ics": args.ics, "n_ics": n_ics,
             "duration_s": args.duration or scenario.simulation.duration,
             "saturation": "smooth",
             "actuator_limits": "on" if scenario.actuators.limits else "off"},
@@ -302,8 +321,11 @@ def main(argv=None) -> dict:
 
     plot_search_traces(entries, out / f"{stem}.png", args.budget_s,
                        title=f"Robust tuning at equal wall time ({dev.device_kind}, "
-                             f"{result['scale']} scale, CVaR {args.alpha} over {n_ics} "
-                             "initial states)")
+                             f"{result['scale']} scale, {args.aggregate} over {n_ics} "
+                             f"initial states, alpha {args.alpha})",
+                       **({} if args.aggregate == "cvar" else dict(
+                           ylabel="best objective so far (states failed + squashed CVaR)",
+                           log=False)))
     for e in entries:
         print(f"{e['space']:>13} {e['method']:>14}: best {e['best_objective']:.5g} in "
               f"{e['wall_s']:.1f} s, {e['rollouts']} rollouts, Table 3 "

@@ -1,4 +1,4 @@
-"""Robust tuning: the CVaR aggregate, the search boxes and seeds, equal-budget stopping,
+"""Robust tuning: the CVaR and "cells" aggregates, the search boxes and seeds, equal-budget stopping,
 truncated gradients, one CMA-ES generation through the batched evaluator, and the
 benchmark's JSON on a tiny run."""
 
@@ -18,8 +18,8 @@ from diffcapture.control import make_gains
 from diffcapture.errors import ScenarioError
 from diffcapture.objective import cvar, simulate_truncated
 from diffcapture.rollout import simulate
-from diffcapture.search import (PopulationEvaluator, SearchTrace, random_params,
-                                run_to_budget, search_space, space_box)
+from diffcapture.search import (PopulationEvaluator, SearchTrace, cells_objective,
+                                random_params, run_to_budget, search_space, space_box)
 from diffcapture.tune_options import TuneOptions
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
@@ -105,6 +105,34 @@ def test_evaluator_scores_every_set_on_every_state(evaluator):
     assert evaluator.rollouts == 6
 
 
+def test_cells_objective_puts_the_states_passed_first():
+    failed = np.array([3, 2, 2, 0, 1, 1])
+    value = np.array([1.0, 5e4, 10.0, 7e8, np.inf, np.nan])
+    out = cells_objective(value, failed)
+    # v / (1 + v) in [0, 1), one division and one addition: a few ulp of failed + 1
+    np.testing.assert_allclose(out[:4], failed[:4] + value[:4] / (1 + value[:4]),
+                               rtol=EXACT)
+    assert np.all(out[:4] >= failed[:4]) and np.all(out[:4] < failed[:4] + 1)
+    # one state more passed beats any CVaR; among equal counts the lower CVaR wins
+    assert out[3] < out[2] < out[1] < out[0]
+    assert np.isinf(out[4]) and np.isinf(out[5])
+
+
+def test_evaluator_cells_aggregate_is_the_same_rollouts_scored_by_count(scenario, evaluator):
+    params = random_params(evaluator.space, 3, seed=0)
+    plain = evaluator(params)
+    by_cells = PopulationEvaluator(scenario, evaluator.space, evaluator.options,
+                                   evaluator.ics, alpha=0.5, aggregate="cells")(params)
+    # The same compiled rollouts on the same inputs: identical CVaR and pass fractions.
+    np.testing.assert_array_equal(by_cells["cvar"], plain["loss"])
+    np.testing.assert_array_equal(by_cells["pass_fraction"], plain["pass_fraction"])
+    failed = np.rint(evaluator.n_ics * (1 - plain["pass_fraction"]))
+    np.testing.assert_array_equal(by_cells["loss"], cells_objective(plain["loss"], failed))
+    with pytest.raises(ValueError, match="aggregate: 'count' is not one of cvar, cells"):
+        PopulationEvaluator(scenario, evaluator.space, evaluator.options, evaluator.ics,
+                            aggregate="count")
+
+
 def test_one_cma_es_generation_through_the_evaluator(evaluator):
     pytest.importorskip("evosax")
     from diffcapture.search import cma_generation
@@ -171,6 +199,22 @@ def test_benchmark_json_schema_on_a_tiny_run(tmp_path):
         assert 0 <= m["table3_pass_count"] <= 30
         # a budget shorter than one step: exactly one step ran
         assert m["steps"] == 1 and m["rollouts"] == 3
+
+
+def test_benchmark_cells_aggregate_runs_only_the_derivative_free_methods(tmp_path):
+    import robust_tuning
+
+    result = robust_tuning.main([
+        "--spaces", "impedance", "--methods", "random search,gradient",
+        "--aggregate", "cells", "--duration", str(TINY), "--verdict-duration", str(TINY),
+        "--budget-s", "0.01", "--population", "3", "--ics", "samples:1",
+        "--out", str(tmp_path)])
+    assert [m["method"] for m in result["methods"]] == ["random search"]
+    assert result["objective"]["aggregate"].startswith("states failed")
+    (m,) = result["methods"]
+    # best objective = states failed + a squashed CVaR in [0, 1)
+    failed = int(np.floor(m["best_objective"]))
+    assert m["objective_states_passed"] == 1 - failed and failed in (0, 1)
 
 
 def test_benchmark_refuses_bad_arguments(capsys):

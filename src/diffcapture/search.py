@@ -86,14 +86,38 @@ def gains_row(gains: Gains, i: int = 0) -> dict[str, float]:
     return row
 
 
+# How a gain set's per-state scores become its objective (PopulationEvaluator).
+AGGREGATES = ("cvar", "cells")
+
+
+def cells_objective(cvar_value: np.ndarray, failed: np.ndarray) -> np.ndarray:
+    """The "cells" objective: the number of initial states that fail some requirement,
+    plus the CVaR squashed into [0, 1) by v / (1 + v) as the tie-breaker. A set that
+    passes more states always scores lower; among sets that pass as many, the lower
+    CVaR wins (the squash is increasing). Non-finite CVaR: inf. Searches that rank (CMA-ES)
+    or take the minimum (random search) see the pass count first."""
+    v = np.asarray(cvar_value, float)
+    with np.errstate(invalid="ignore", over="ignore"):
+        squashed = np.where(np.isfinite(v) & (v >= 0), v / (1.0 + v), np.nan)
+    return np.where(np.isfinite(squashed), np.asarray(failed, float) + squashed, np.inf)
+
+
 class PopulationEvaluator:
     """The robust objective of many gain sets, forward only: each set on every target
     initial state, all in one `run_batch` (smooth saturation, the tuner's), scored on the
-    host as `objective.make_objective` scores them."""
+    host as `objective.make_objective` scores them.
+
+    `aggregate`: "cvar" (the default) is the CVaR at `alpha` over the states of J plus the
+    requirement penalties, the tuner's objective; "cells" (`cells_objective`) puts the
+    number of states passed first, for searches that widen the envelope and need no
+    gradient."""
 
     def __init__(self, scenario: Scenario, space: GainSpace, options: TuneOptions,
                  ics: TargetInitialState, *, alpha: float = 1.0, max_batch: int | None = None,
-                 fixed: Gains | None = None):
+                 fixed: Gains | None = None, aggregate: str = "cvar"):
+        if aggregate not in AGGREGATES:
+            raise ValueError(f"aggregate: {aggregate!r} is not one of {', '.join(AGGREGATES)}")
+        self.aggregate = aggregate
         self.scenario, self.space, self.options, self.alpha = scenario, space, options, alpha
         self.duration = float(scenario.simulation.duration if options.duration is None
                               else options.duration)
@@ -104,7 +128,8 @@ class PopulationEvaluator:
         self.rollouts = 0
 
     def __call__(self, flat: np.ndarray) -> dict[str, np.ndarray]:
-        """loss (n,): CVaR of J + P over the ICs; per_ic (n, N); pass_fraction (n,)."""
+        """loss (n,): the objective (`aggregate`); cvar (n,): CVaR of J + P over the ICs;
+        per_ic (n, N); pass_fraction (n,)."""
         n, N = len(flat), self.n_ics
         gains = gains_of(self.space, flat, self.fixed)
         gains = jax.tree_util.tree_map(lambda x: np.repeat(x, N, axis=0), gains)
@@ -115,8 +140,12 @@ class PopulationEvaluator:
         loss, passed = self.score(run.result)
         loss = np.where(np.isfinite(loss), loss, np.inf).reshape(n, N)
         agg = np.asarray(cvar(jnp.asarray(loss), self.alpha))
-        return {"loss": np.where(np.isnan(agg), np.inf, agg), "per_ic": loss,
-                "pass_fraction": passed.reshape(n, N).mean(1)}
+        agg = np.where(np.isnan(agg), np.inf, agg)
+        passed = passed.reshape(n, N)
+        objective = agg if self.aggregate == "cvar" else cells_objective(
+            agg, N - passed.sum(1))
+        return {"loss": objective, "cvar": agg, "per_ic": loss,
+                "pass_fraction": passed.mean(1)}
 
     def score(self, result) -> tuple[np.ndarray, np.ndarray]:
         """(J + P, passes every requirement) of every rollout of a result."""

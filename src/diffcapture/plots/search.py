@@ -15,11 +15,13 @@ _MARKERS = {"random search": "s", "CMA-ES": "^", "gradient": "o", "hybrid": "D"}
 
 
 def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | None = None,
-                       title: str = "Robust tuning at equal wall time") -> None:
+                       title: str = "Robust tuning at equal wall time",
+                       ylabel: str = "best objective so far (CVaR of J + penalty)",
+                       log: bool = True) -> None:
     """One line per entry of `methods` (each with "space", "method" and a "trace" of
     wall_s and best lists): the best objective so far against wall time after
     compilation; colour and marker = method, line style = search space; the budget as a
-    vertical line."""
+    vertical line; a log axis unless `log` is False."""
     fig, ax = plt.subplots(figsize=(8, 5))
     spaces = sorted({m["space"] for m in methods})
     styles = dict(zip(spaces, ("-", "--", ":", "-.")))
@@ -36,9 +38,10 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
                 label=f"{m['space']}: {m['method']}")
     if budget_s is not None:
         ax.axvline(budget_s, color="k", ls=":", lw=1, label="budget")
-    ax.set_yscale("log")
+    if log:
+        ax.set_yscale("log")
     ax.set_xlabel("wall time after compilation (s)")
-    ax.set_ylabel("best objective so far (CVaR of J + penalty)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, ncol=2)
