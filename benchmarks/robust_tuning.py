@@ -34,7 +34,9 @@ Every method's best set is then judged on the 30 Table 3-layout cells with the
 actuators' physical clip over --verdict-duration seconds (default the scenario's 60 s).
 --check-truncation also measures, at the gradient's random starts, the cosine between
 the truncated and the full gradient and whether a step along the truncated one lowers the
-objective. Output: robust_tuning-<device>-<date>[-<tag>].json and .png under --out.
+objective. Output: robust_tuning-<device>-<date>[-<tag>].json and .png under --out, and
+each method's best set as a gains file in the folder <the same stem>-gains/ (for
+`diffcapture range --gains`).
 """
 
 from __future__ import annotations
@@ -180,7 +182,7 @@ def main(argv=None) -> dict:
                              build_model, cma_es, gains_of, gains_row,
                              make_gains, random_params, random_search, search_space,
                              SEARCH_SPACES, layout_feasible, table3_layout,
-                             table3_pass_counts)
+                             table3_pass_counts, gains_toml_text, tables_from_gains)
 
     spaces = [s for s in args.spaces.split(",") if s]
     methods = [m for m in args.methods.split(",") if m]
@@ -289,10 +291,21 @@ def main(argv=None) -> dict:
     counts = table3_pass_counts(scenario, all_sets, table3_layout(),
                                 duration=args.verdict_duration)
     verdict_s = time.perf_counter() - t0
+    out = Path(args.out)
+    stem = f"robust_tuning-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
+    stem += f"-{args.tag}" if args.tag else ""
     for i, e in enumerate(entries):
         e["table3_pass_count"] = int(counts[i])
         e["best_gains"] = gains_row(all_sets, i)
         e["montecarlo_success"] = None
+        # The best set as a gains file, for `diffcapture range --gains` and `nominal`.
+        one = jax.tree_util.tree_map(lambda x: np.asarray(x)[i], all_sets)
+        name = f"{stem}-gains/{e['space']}-{e['method'].replace(' ', '-')}.toml"
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_text(gains_toml_text(
+            tables_from_gains(one), f"robust_tuning.py: best {e['method']} set in the "
+            f"{e['space']} space; Table 3 (limits on, clip): {e['table3_pass_count']}/30"))
+        e["gains_file"] = name
     result = {
         "benchmark": "robust tuning at equal wall time", "device": dev.device_kind,
         "platform": dev.platform, "scale": "CPU" if dev.platform == "cpu" else "GPU",
@@ -312,10 +325,7 @@ def main(argv=None) -> dict:
                     "impulse_bound_feasible_count": int(layout_feasible(scenario).sum())},
         "budget_s": args.budget_s, "methods": entries, "truncation_check": checks,
         "args": vars(args)}
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"robust_tuning-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
-    stem += f"-{args.tag}" if args.tag else ""
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
     from diffcapture import plot_search_traces
 

@@ -16,6 +16,7 @@ import pytest
 from diffcapture.conditions import ic_samples
 from diffcapture.control import make_gains
 from diffcapture.errors import ScenarioError
+from diffcapture.gains_io import load_gains_row
 from diffcapture.objective import cvar, simulate_truncated
 from diffcapture.rollout import simulate
 from diffcapture.search import (PopulationEvaluator, SearchTrace, cells_objective,
@@ -176,7 +177,7 @@ def test_truncated_rollout_keeps_the_primal_and_a_gradient(bundle, scenario):
     assert np.isfinite(tangent) and tangent != 0.0
 
 
-def test_benchmark_json_schema_on_a_tiny_run(tmp_path):
+def test_benchmark_json_schema_on_a_tiny_run(scenario, tmp_path):
     import robust_tuning
 
     result = robust_tuning.main([
@@ -197,6 +198,10 @@ def test_benchmark_json_schema_on_a_tiny_run(tmp_path):
                     "table3_pass_count"):
             assert key in m
         assert 0 <= m["table3_pass_count"] <= 30
+        # its best set as a gains file that `range --gains` reads back, exactly (repr)
+        row = load_gains_row(tmp_path / m["gains_file"], scenario, per_arm=True)
+        for key in ("m_T", "k_R", "kp_T", "kd_R"):
+            assert row[key] == m["best_gains"][key]
         # a budget shorter than one step: exactly one step ran
         assert m["steps"] == 1 and m["rollouts"] == 3
 

@@ -31,7 +31,7 @@ from diffcapture.errors import (EmptyRangeError, InvalidGainError, NegativeGainE
 from diffcapture.envelope import layout_feasible
 from diffcapture.evaluation import evaluate
 from diffcapture.gains_io import (GAIN_COLUMNS, gains_batch, gains_toml_text,
-                                  scenario_with_gains, tables_from_row)
+                                  load_gains_row, scenario_with_gains, tables_from_row)
 from diffcapture.grids import (GainGrid, grid_csv_text, grid_from_csv_text,
                                grid_from_toml_data, load_grid, table2_grid)
 from diffcapture.reports.sweeps import write_applicability_outputs, write_grid_outputs
@@ -315,6 +315,49 @@ def test_range_command_with_a_gains_file_and_a_fine_map(scenario, tmp_path, caps
     assert dirs == [135.0, 225.0]
     for png in ("map_verdict.png", "map_margin.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_gains_batch_takes_one_value_or_one_per_arm(scenario):
+    row = dict(table2_grid(scenario).row(14))
+    per_arm = dict(row, m_T=[10.0, 25.0], k_R=[5.0, 7.5])
+    g = gains_batch([row, per_arm], 2)
+    np.testing.assert_array_equal(g.impedance.m_T, [[row["m_T"]] * 2, [10.0, 25.0]])
+    np.testing.assert_array_equal(g.impedance.k_R, [[row["k_R"]] * 2, [5.0, 7.5]])
+    np.testing.assert_array_equal(g.impedance.c_T, [[row["c_T"]] * 2] * 2)
+    np.testing.assert_array_equal(g.base_pd.kp_T, [row["kp_T"]] * 2)
+    with pytest.raises(InvalidGainError, match=r"impedance.m_T = \[1.0, 2.0, 3.0\] is out "
+                                               r"of range: allowed one number or 2"):
+        gains_batch([dict(row, m_T=[1.0, 2.0, 3.0])], 2)
+
+
+def test_range_maps_a_per_arm_gain_set_and_a_grid_refuses_it(scenario, tmp_path, capsys):
+    tables = tables_from_row(table2_grid(scenario).row(14))
+    tables["impedance"]["m_T"] = [10.0, 25.0]
+    path = tmp_path / "asym.toml"
+    path.write_text(gains_toml_text(tables))
+    with pytest.raises(InvalidGainError, match="allowed one number for both arms in a grid"):
+        load_gains_row(path, scenario)
+    out = tmp_path / "range"
+    rc = cli.main(["range", "--out", str(out), "--gains", str(path), "--duration",
+                   str(DURATION), "--allow-short", "--max-batch", str(MAX_BATCH), "--quiet"])
+    assert rc == 0
+    assert "m_T = [10, 25]" in (out / "table3.md").read_text()
+    summary = json.loads((out / "table3_summary.json").read_text())
+    assert summary["gain_sets"]["asym"]["m_T"] == [10.0, 25.0]
+    # The map's cells are the rollouts of the per-arm set: the same compiled chunks give
+    # the same numbers, and the CSV's 10 significant digits round by at most 5e-10.
+    d, sp, r = table3_layout().states()
+    row = load_gains_row(path, scenario, per_arm=True)
+    own = run_batch(scenario, gains_batch([row] * len(d), 2), target_states(d, sp, r),
+                    duration=DURATION, max_batch=MAX_BATCH)
+    lines = (out / "table3.csv").read_text().splitlines()
+    col = lines[0].split(",").index("J")
+    J = np.array([float(line.split(",")[col]) for line in lines[1:]])
+    np.testing.assert_allclose(J, evaluate(own.result, scenario).J, rtol=5e-10, atol=0)
+    # and the arms' m_T mattered: the symmetric set of arm 1's value maps otherwise
+    sym = run_batch(scenario, gains_batch([dict(row, m_T=10.0)] * len(d), 2),
+                    target_states(d, sp, r), duration=DURATION, max_batch=MAX_BATCH)
+    assert not np.array_equal(J, evaluate(sym.result, scenario).J)
 
 
 _SHARDED = textwrap.dedent("""

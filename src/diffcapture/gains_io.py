@@ -10,7 +10,8 @@ out-of-range values are refused with the file's name, the field and its allowed 
 
 Three views of one gain set, converted here: the tables {"impedance": {...}, "base_pd":
 {...}} of a file, a flat row {m_T: ..., kd_R: ...} (one value for both arms, as a grid
-holds it), and the `control.Gains` PyTree the rollout takes.
+holds it; a map's row may hold a list, one value per arm), and the `control.Gains`
+PyTree the rollout takes.
 """
 
 from __future__ import annotations
@@ -143,24 +144,41 @@ def scenario_gains(scenario: Scenario) -> dict[str, float]:
     return row
 
 
-def load_gains_row(path: str | Path, scenario: Scenario) -> dict[str, float]:
-    """A gains file as one flat row, completed from the scenario. A grid or map row
-    holds one set for both arms, so per-arm values are refused here."""
+def load_gains_row(path: str | Path, scenario: Scenario, *,
+                   per_arm: bool = False) -> dict[str, Any]:
+    """A gains file as one flat row, completed from the scenario. A grid row holds one
+    set for both arms, so per-arm values (lists) are refused unless `per_arm` (a map's
+    rows, `range --gains`, may differ between the arms)."""
     tables = read_gain_tables(path, scenario)
     for key, v in tables["impedance"].items():
-        if isinstance(v, list):
+        if isinstance(v, list) and not per_arm:
             raise InvalidGainError(f"{path}: impedance.{key} = {v!r} is out of range: "
-                                   "allowed one number for both arms in a grid or map")
+                                   "allowed one number for both arms in a grid")
     return {**tables["impedance"], **tables["base_pd"]}
 
 
-def gains_batch(rows: Sequence[Mapping[str, float]], n_arms: int) -> Gains:
-    """A numpy-valued batch of Gains from flat rows (one value for both arms)."""
-    col = {k: np.asarray([r[k] for r in rows], np.float64) for k in GAIN_COLUMNS}
+def format_gain(value: Any) -> str:
+    """A row's gain value for a table: a number, or one number per arm in brackets."""
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(f"{float(v):g}" for v in value) + "]"
+    return f"{float(value):g}"
+
+
+def gains_batch(rows: Sequence[Mapping[str, Any]], n_arms: int) -> Gains:
+    """A numpy-valued batch of Gains from flat rows: an impedance gain is one value for
+    every arm or a list of `n_arms` values (per-arm rows, `load_gains_row(per_arm=True)`)."""
+    def per_arm(value, key):
+        v = np.asarray(value, np.float64)
+        if v.ndim == 1 and v.size != n_arms:
+            raise InvalidGainError(f"impedance.{key} = {list(value)!r} is out of range: "
+                                   f"allowed one number or {n_arms} (one per arm)")
+        return np.broadcast_to(v, (n_arms,))
+
+    imp = {k: np.stack([per_arm(r[k], k) for r in rows]) for k in IMPEDANCE_FIELDS}
     return Gains(
-        impedance=ImpedanceGains(**{k: np.repeat(col[k][:, None], n_arms, axis=1)
-                                    for k in IMPEDANCE_FIELDS}),
-        base_pd=BasePDGains(**{k: col[k] for k in BASE_PD_FIELDS}))
+        impedance=ImpedanceGains(**imp),
+        base_pd=BasePDGains(**{k: np.asarray([r[k] for r in rows], np.float64)
+                               for k in BASE_PD_FIELDS}))
 
 
 def scenario_with_gains(path: str | Path, scenario: Scenario) -> Scenario:

@@ -59,7 +59,7 @@ def _gain_sets(args, scenario):
         while label in seen:
             label += "'"
         seen.add(label)
-        sets.append((label, load_gains_row(p, scenario)))
+        sets.append((label, load_gains_row(p, scenario, per_arm=True)))
     return sets
 
 

@@ -14,7 +14,7 @@ from diffcapture.control import IMPEDANCE_FIELDS
 from diffcapture.envelope import layout_feasible
 from diffcapture.evaluation import Evaluation
 from diffcapture.outputs import remove_written
-from diffcapture.gains_io import GAIN_COLUMNS, gains_toml_text, tables_from_row
+from diffcapture.gains_io import GAIN_COLUMNS, format_gain, gains_toml_text, tables_from_row
 from diffcapture.reports.common import (GAIN_UNITS, csv_text, device_info, json_default,
                                         write_readme, write_text)
 from diffcapture.requirements import MARGIN_DEFINITIONS, REQUIREMENTS
@@ -212,7 +212,7 @@ def table3_markdown(res: ApplicabilityResult, feasible: np.ndarray | None = None
         gains = res.gain_sets[g]
         out.append(f"## Gains: {label}")
         out.append("")
-        out.append(", ".join(f"{k} = {gains[k]:g}" for k in GAIN_COLUMNS))
+        out.append(", ".join(f"{k} = {format_gain(gains[k])}" for k in GAIN_COLUMNS))
         out.append("")
         for di, direction in enumerate(lay.directions_deg):
             if len(lay.directions_deg) > 1 or direction != HEAD_ON_DEG:
