@@ -197,7 +197,9 @@ def _gains_cases():
               for k in ("kp_T", "kp_R", "kd_T", "kd_R") for v in GAIN_BAD[::2]]
     cases += [("[impedance]\nm_T = 0.0\n", "impedance.m_T"),
               ("[impedance]\nm_T = 1e-300\n", "impedance.m_T"),
-              ("[impedance]\nm_T = [10.0, 20.0]\n", "impedance.m_T"),  # per arm: not here
+              # per arm: one value for each of the two arms, each in range
+              ("[impedance]\nm_T = [10.0, 20.0, 30.0]\n", "impedance.m_T"),
+              ("[impedance]\nm_T = [10.0, -1.0]\n", "impedance.m_T"),
               ("[impedance]\nq_T = 1.0\n", "impedance.q_T"),
               ("[impedance]\nm_T = 1.0\n[extra]\na = 1\n", "extra"),
               ("[base_pd]\nkp_T = 1.0\n", "[impedance]"),
