@@ -31,7 +31,9 @@ Methods (--methods), each stopped at --budget-s seconds of wall time after compi
   --starts best sets for the rest.
 
 Every method's best set is then judged on the 30 Table 3-layout cells with the
-actuators' physical clip over --verdict-duration seconds (default the scenario's 60 s).
+actuators' physical clip over --verdict-duration seconds (default the scenario's 60 s),
+and, with the defaults, on the same --mc-samples draws of the package's dispersion spec
+(`diffcapture montecarlo`'s): the fraction that pass, with its Wilson interval.
 --check-truncation also measures, at the gradient's random starts, the cosine between
 the truncated and the full gradient and whether a step along the truncated one lowers the
 objective. Output: robust_tuning-<device>-<date>[-<tag>].json and .png under --out, and
@@ -81,6 +83,9 @@ def _args(argv=None):
                          "granularity of --differentiated-s; default: the scenario's)")
     ap.add_argument("--hybrid-fraction", type=float, default=0.3)
     ap.add_argument("--check-truncation", action="store_true")
+    ap.add_argument("--mc-samples", type=int, default=1000,
+                    help="Monte-Carlo samples (the package's dispersion spec, limits on) "
+                         "on which every best set and the defaults are judged; 0: none")
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="")
@@ -90,6 +95,7 @@ def _args(argv=None):
               ("--alpha", 0 < args.alpha <= 1, "0 < alpha <= 1"),
               ("--population", args.population >= 2, "an integer >= 2"),
               ("--starts", args.starts >= 1, "an integer >= 1"),
+              ("--mc-samples", args.mc_samples >= 0, "an integer >= 0"),
               ("--hybrid-fraction", 0 < args.hybrid_fraction < 1, "0 < f < 1"),
               ("--ics", args.ics in ("table3", "table3-feasible")
                or (args.ics.startswith("samples:") and args.ics[8:].isdigit()
@@ -169,6 +175,39 @@ def truncation_check(bundle, options, ev, params, ics, alpha, t_d):
         step = params - 0.05 * d / np.linalg.norm(d, axis=1, keepdims=True)
         out[f"loss_after_step_{name}"] = ev(step)["loss"].tolist()
     return out
+
+
+def montecarlo_success(args, scenario, entries, all_sets) -> dict | None:
+    """Every method's best set and the defaults (the last set of `all_sets`) on the same
+    --mc-samples draws of the package's dispersion spec, with the actuators' clip over the
+    verdict's duration: each entry's "montecarlo_success" (the fraction that pass) and
+    "montecarlo_interval" (Wilson's 95 %), and the run's own record, returned."""
+    if args.mc_samples == 0:
+        return None
+    import jax
+
+    from diffcapture import (default_spec_path, draw_samples, load_spec, run_montecarlo,
+                             tables_from_gains)
+
+    spec = load_spec(default_spec_path(), scenario)
+    samples = draw_samples(spec, scenario, args.mc_samples)
+    names = [f"{e['space']}: {e['method']}" for e in entries] + ["defaults"]
+    sets = [(name, tables_from_gains(jax.tree_util.tree_map(lambda x: np.asarray(x)[i],
+                                                             all_sets)))
+            for i, name in enumerate(names)]
+    t0 = time.perf_counter()
+    mc = run_montecarlo(scenario, samples, sets, duration=args.verdict_duration)
+    wall_s = time.perf_counter() - t0
+    summary = mc.summary()["gain_sets"]
+    for e, name in zip(entries, names):
+        e["montecarlo_success"] = summary[name]["success"]["p"]
+        e["montecarlo_interval"] = [summary[name]["success"]["low"],
+                                    summary[name]["success"]["high"]]
+    return {"spec": default_spec_path().name, "n_samples": args.mc_samples,
+            "seed": spec.seed, "duration_s": mc.duration, "wall_s": wall_s,
+            "defaults_success": summary["defaults"]["success"]["p"],
+            "defaults_interval": [summary["defaults"]["success"]["low"],
+                                  summary["defaults"]["success"]["high"]]}
 
 
 def main(argv=None) -> dict:
@@ -306,6 +345,7 @@ def main(argv=None) -> dict:
             tables_from_gains(one), f"robust_tuning.py: best {e['method']} set in the "
             f"{e['space']} space; Table 3 (limits on, clip): {e['table3_pass_count']}/30"))
         e["gains_file"] = name
+    montecarlo = montecarlo_success(args, scenario, entries, all_sets)
     result = {
         "benchmark": "robust tuning at equal wall time", "device": dev.device_kind,
         "platform": dev.platform, "scale": "CPU" if dev.platform == "cpu" else "GPU",
@@ -323,6 +363,7 @@ def main(argv=None) -> dict:
                     "scenario_default_pass_count": int(counts[-1]),
                     # Cells that one-sided contact could capture at all, any gains.
                     "impulse_bound_feasible_count": int(layout_feasible(scenario).sum())},
+        "montecarlo": montecarlo,
         "budget_s": args.budget_s, "methods": entries, "truncation_check": checks,
         "args": vars(args)}
     out.mkdir(parents=True, exist_ok=True)
@@ -337,9 +378,11 @@ def main(argv=None) -> dict:
                            ylabel="best objective so far (states failed + squashed CVaR)",
                            log=False)))
     for e in entries:
+        mc = ("" if e["montecarlo_success"] is None
+              else f", Monte Carlo {100 * e['montecarlo_success']:.1f} %")
         print(f"{e['space']:>13} {e['method']:>14}: best {e['best_objective']:.5g} in "
               f"{e['wall_s']:.1f} s, {e['rollouts']} rollouts, Table 3 "
-              f"{e['table3_pass_count']}/30")
+              f"{e['table3_pass_count']}/30{mc}")
     return result
 
 

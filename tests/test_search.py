@@ -17,6 +17,7 @@ from diffcapture.conditions import ic_samples
 from diffcapture.control import make_gains
 from diffcapture.errors import ScenarioError
 from diffcapture.gains_io import load_gains_row
+from diffcapture.montecarlo import wilson_interval
 from diffcapture.objective import cvar, simulate_truncated
 from diffcapture.rollout import simulate
 from diffcapture.search import (PopulationEvaluator, SearchTrace, cells_objective,
@@ -183,7 +184,8 @@ def test_benchmark_json_schema_on_a_tiny_run(scenario, tmp_path):
     result = robust_tuning.main([
         "--spaces", "impedance", "--methods", "random search,CMA-ES",
         "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
-        "--population", "3", "--ics", "samples:1", "--out", str(tmp_path)])
+        "--population", "3", "--ics", "samples:1", "--mc-samples", "2",
+        "--out", str(tmp_path)])
     files = sorted(p.name for p in tmp_path.iterdir())
     assert any(f.endswith(".json") for f in files) and any(f.endswith(".png") for f in files)
     saved = json.loads(next(tmp_path.glob("*.json")).read_text())
@@ -204,6 +206,13 @@ def test_benchmark_json_schema_on_a_tiny_run(scenario, tmp_path):
             assert row[key] == m["best_gains"][key]
         # a budget shorter than one step: exactly one step ran
         assert m["steps"] == 1 and m["rollouts"] == 3
+        # judged on the same 2 Monte-Carlo samples as the defaults: k of 2, Wilson's interval
+        k = m["montecarlo_success"] * 2
+        assert k in (0.0, 1.0, 2.0)
+        np.testing.assert_allclose(m["montecarlo_interval"], wilson_interval(int(k), 2),
+                                   rtol=EXACT)
+    assert saved["montecarlo"]["n_samples"] == 2
+    assert 0.0 <= saved["montecarlo"]["defaults_success"] <= 1.0
 
 
 def test_benchmark_cells_aggregate_runs_only_the_derivative_free_methods(tmp_path):
@@ -213,8 +222,9 @@ def test_benchmark_cells_aggregate_runs_only_the_derivative_free_methods(tmp_pat
         "--spaces", "impedance", "--methods", "random search,gradient",
         "--aggregate", "cells", "--duration", str(TINY), "--verdict-duration", str(TINY),
         "--budget-s", "0.01", "--population", "3", "--ics", "samples:1",
-        "--out", str(tmp_path)])
+        "--mc-samples", "0", "--out", str(tmp_path)])
     assert [m["method"] for m in result["methods"]] == ["random search"]
+    assert result["montecarlo"] is None and result["methods"][0]["montecarlo_success"] is None
     assert result["objective"]["aggregate"].startswith("states failed")
     (m,) = result["methods"]
     # best objective = states failed + a squashed CVaR in [0, 1)
