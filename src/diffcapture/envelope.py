@@ -37,6 +37,7 @@ import jax
 import numpy as np
 
 from diffcapture.conditions import ApplicabilityLayout, table3_layout, target_states
+from diffcapture.mjcf import arm_plates
 from diffcapture.physics import default_physics
 from diffcapture.scenario import Scenario
 
@@ -70,13 +71,9 @@ class ImpulseBound:
         """The bound of one (unbatched, numpy) `physics.Physics` element: its target mass,
         inertia and centre of mass, its pose and its contact friction, on the scenario's
         geometry and requirements (the plates' offsets from the same forward kinematics
-        as `mjcf.deployed_geometry`)."""
-        lengths = np.array([link.length for link in s.arms.links])
-        phi = np.cumsum(np.asarray(physics.joint_angles, np.float64), axis=-1)
-        end_y = (np.asarray(physics.mount_points, np.float64)[:, 1]
-                 + np.sum(lengths * np.sin(phi), axis=-1))
-        reach = s.spring.rest_length + s.plate.plate_thickness / 2
-        plate_y = end_y + reach * np.sin(phi[:, -1])
+        as the model, `mjcf.arm_plates`)."""
+        plate_y = arm_plates(s, np.asarray(physics.joint_angles, np.float64),
+                             np.asarray(physics.mount_points, np.float64))["centre_y"]
         com_x, com_y = (float(v) for v in np.asarray(physics.target_com))
         return ImpulseBound(
             mass=float(physics.target_mass), inertia=float(physics.target_inertia),

@@ -75,28 +75,38 @@ def _f(*values: float) -> str:
     return " ".join(repr(float(v)) for v in values)
 
 
-def deployed_geometry(s: Scenario) -> dict[str, np.ndarray]:
-    """Plane geometry of the deployed arms in the base frame at t = 0.
+def arm_plates(s: Scenario, joint_angles, mount_points, xp=np) -> dict:
+    """Forward kinematics of the arms at rest, in the base frame: for joint angles
+    (n_arms, n_links) in radians, relative link to link, and mount points (n_arms, 2),
+    each arm's last-link endpoint (x, y), its absolute angle, the centre (x, y) of its
+    plate's front face at the spring's rest length, and the x of that face's foremost
+    corner. `xp` is numpy, or jax.numpy where the pose is traced (`physics`). The one
+    place of this geometry: the MJCF, the per-element target placement and the impulse
+    bound's lever arms all take it from here."""
+    lengths = xp.asarray([link.length for link in s.arms.links])
+    phi = xp.cumsum(xp.asarray(joint_angles), axis=-1)  # absolute link angles
+    mounts = xp.asarray(mount_points)
+    end_x = mounts[:, 0] + xp.sum(lengths * xp.cos(phi), axis=-1)
+    end_y = mounts[:, 1] + xp.sum(lengths * xp.sin(phi), axis=-1)
+    last = phi[:, -1]
+    reach = s.spring.rest_length + s.plate.plate_thickness / 2
+    centre_x = end_x + reach * xp.cos(last)
+    centre_y = end_y + reach * xp.sin(last)
+    # The face's two corners lie half its height either side of the centre, across the
+    # last link; the one furthest along +x faces the target.
+    front_x = centre_x + xp.abs(s.plate.height / 2 * xp.sin(last))
+    return {"end_x": end_x, "end_y": end_y, "last_link_angle": last,
+            "centre_x": centre_x, "centre_y": centre_y, "front_x": front_x}
 
-    Returns the endpoint of each last link, its angle, and the x of the plates' front
-    faces, which places the target.
-    """
-    endpoints, angles, fronts = [], [], []
-    for (mx, my), rel in zip(s.arms.mount_points, s.arms.joint_angles_deg):
-        x, y, phi = mx, my, 0.0
-        for link, a in zip(s.arms.links, rel):
-            phi += math.radians(a)
-            x += link.length * math.cos(phi)
-            y += link.length * math.sin(phi)
-        endpoints.append((x, y))
-        angles.append(phi)
-        reach = s.spring.rest_length + s.plate.plate_thickness / 2
-        half_h = s.plate.height / 2
-        # The front face's two corners; the one furthest along +x faces the target.
-        cx = x + reach * math.cos(phi)
-        fronts.append(max(cx + sgn * half_h * -math.sin(phi) for sgn in (-1, 1)))
-    return {"endpoints": np.array(endpoints), "last_link_angles": np.array(angles),
-            "plate_front_x": np.array(fronts)}
+
+def deployed_geometry(s: Scenario) -> dict[str, np.ndarray]:
+    """Plane geometry of the deployed arms in the base frame at t = 0 (`arm_plates` of
+    the scenario's pose): the endpoint of each last link, its angle, and the x of the
+    plates' front faces, which places the target."""
+    g = arm_plates(s, np.radians(np.asarray(s.arms.joint_angles_deg, np.float64)),
+                   np.asarray(s.arms.mount_points, np.float64))
+    return {"endpoints": np.stack([g["end_x"], g["end_y"]], -1),
+            "last_link_angles": g["last_link_angle"], "plate_front_x": g["front_x"]}
 
 
 def target_initial_position(s: Scenario) -> tuple[float, float]:

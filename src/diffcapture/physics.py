@@ -37,7 +37,7 @@ import numpy as np
 from diffcapture.errors import ScenarioError
 from diffcapture.measurement import (MeasurementNoise, check_noise, constant_noise,
                                      controller_noise, default_noise)
-from diffcapture.mjcf import ModelBundle
+from diffcapture.mjcf import ModelBundle, arm_plates
 from diffcapture.mjx_compat import mjx
 from diffcapture.pytree import pytree_dataclass
 from diffcapture.scenario import Scenario
@@ -290,17 +290,9 @@ def _quat_z(angle):
 
 
 def plate_front_x(s: Scenario, joint_angles, mount_points):
-    """x (base frame) of the plates' foremost front corner at t = 0 for the given pose:
-    `mjcf.deployed_geometry`'s placement of the target, in jnp so it can be traced."""
-    lengths = jnp.asarray([link.length for link in s.arms.links])
-    phi = jnp.cumsum(joint_angles, axis=-1)  # (n_arms, n_links) absolute link angles
-    end_x = mount_points[:, 0] + jnp.sum(lengths * jnp.cos(phi), -1)
-    last = phi[:, -1]
-    reach = s.spring.rest_length + s.plate.plate_thickness / 2
-    half_h = s.plate.height / 2
-    centre = end_x + reach * jnp.cos(last)
-    corner = jnp.abs(half_h * jnp.sin(last))
-    return jnp.max(centre + corner)
+    """x (base frame) of the plates' foremost front corner at t = 0 for the given pose
+    (`mjcf.arm_plates` in jnp, so that a traced pose places the target)."""
+    return jnp.max(arm_plates(s, joint_angles, mount_points, xp=jnp)["front_x"])
 
 
 def physics_plant(bundle: ModelBundle, physics: Physics, noise_on: bool = False) -> Plant:
