@@ -3,7 +3,7 @@ hybrid, each given the same wall-time budget on one device.
 
     python benchmarks/robust_tuning.py --out benchmarks/results              # GPU scale
     python benchmarks/robust_tuning.py --duration 2 --verdict-duration 2 --budget-s 40 \\
-        --population 6 --starts 2 --ics samples:3 --tag cpu-scale           # CPU scale
+        --population 6 --starts 2 --ics samples:3 --mc-samples 20 --tag cpu-scale  # CPU
 
 Objective, the same for every method: the CVaR at level --alpha (default 1: the mean) over
 a set of target initial states (--ics: "table3-feasible", the default, the Table 3 cells
