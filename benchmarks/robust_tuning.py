@@ -177,24 +177,20 @@ def truncation_check(bundle, options, ev, params, ics, alpha, t_d):
     return out
 
 
-def montecarlo_success(args, scenario, entries, all_sets) -> dict | None:
-    """Every method's best set and the defaults (the last set of `all_sets`) on the same
+def montecarlo_success(args, scenario, entries, set_tables) -> dict | None:
+    """Every method's best set and the defaults (the last of `set_tables`, one gain
+    tables dict per entry and then the defaults') on the same
     --mc-samples draws of the package's dispersion spec, with the actuators' clip over the
     verdict's duration: each entry's "montecarlo_success" (the fraction that pass) and
     "montecarlo_interval" (Wilson's 95 %), and the run's own record, returned."""
     if args.mc_samples == 0:
         return None
-    import jax
-
-    from diffcapture import (default_spec_path, draw_samples, load_spec, run_montecarlo,
-                             tables_from_gains)
+    from diffcapture import default_spec_path, draw_samples, load_spec, run_montecarlo
 
     spec = load_spec(default_spec_path(), scenario)
     samples = draw_samples(spec, scenario, args.mc_samples)
     names = [f"{e['space']}: {e['method']}" for e in entries] + ["defaults"]
-    sets = [(name, tables_from_gains(jax.tree_util.tree_map(lambda x: np.asarray(x)[i],
-                                                             all_sets)))
-            for i, name in enumerate(names)]
+    sets = list(zip(names, set_tables))
     t0 = time.perf_counter()
     mc = run_montecarlo(scenario, samples, sets, duration=args.verdict_duration)
     wall_s = time.perf_counter() - t0
@@ -215,13 +211,13 @@ def main(argv=None) -> dict:
     if args.float64:
         os.environ["JAX_ENABLE_X64"] = "1"
     import jax
-    import jax.numpy as jnp
 
     from diffcapture import (PopulationEvaluator, Scenario, TuneOptions, Tuner,
                              build_model, cma_es, gains_of, gains_row,
                              make_gains, random_params, random_search, search_space,
                              SEARCH_SPACES, layout_feasible, table3_layout,
-                             table3_pass_counts, gains_toml_text, tables_from_gains)
+                             table3_pass_counts, gains_toml_text, tables_from_gains,
+                             run_environment)
 
     spaces = [s for s in args.spaces.split(",") if s]
     methods = [m for m in args.methods.split(",") if m]
@@ -247,7 +243,6 @@ def main(argv=None) -> dict:
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
     bundle = build_model(scenario)
     dev = jax.devices()[0]
-    dtype = str(np.dtype(jnp.result_type(float)))
     ics = _ics(args.ics, scenario)
     n_ics = int(ics.vx.shape[0])
     entries, checks = [], {}
@@ -333,24 +328,25 @@ def main(argv=None) -> dict:
     out = Path(args.out)
     stem = f"robust_tuning-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
     stem += f"-{args.tag}" if args.tag else ""
+    # Each set's gain tables (the entries', then the defaults'), for files and Monte Carlo.
+    set_tables = [tables_from_gains(jax.tree_util.tree_map(lambda x: np.asarray(x)[i],
+                                                            all_sets))
+                  for i in range(len(entries) + 1)]
     for i, e in enumerate(entries):
         e["table3_pass_count"] = int(counts[i])
         e["best_gains"] = gains_row(all_sets, i)
         e["montecarlo_success"] = None
         # The best set as a gains file, for `diffcapture range --gains` and `nominal`.
-        one = jax.tree_util.tree_map(lambda x: np.asarray(x)[i], all_sets)
         name = f"{stem}-gains/{e['space']}-{e['method'].replace(' ', '-')}.toml"
         (out / name).parent.mkdir(parents=True, exist_ok=True)
         (out / name).write_text(gains_toml_text(
-            tables_from_gains(one), f"robust_tuning.py: best {e['method']} set in the "
+            set_tables[i], f"robust_tuning.py: best {e['method']} set in the "
             f"{e['space']} space; Table 3 (limits on, clip): {e['table3_pass_count']}/30"))
         e["gains_file"] = name
-    montecarlo = montecarlo_success(args, scenario, entries, all_sets)
+    montecarlo = montecarlo_success(args, scenario, entries, set_tables)
     result = {
-        "benchmark": "robust tuning at equal wall time", "device": dev.device_kind,
-        "platform": dev.platform, "scale": "CPU" if dev.platform == "cpu" else "GPU",
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "jax": jax.__version__, "dtype": dtype, "objective": {
+        "benchmark": "robust tuning at equal wall time", **run_environment(),
+        "scale": "CPU" if dev.platform == "cpu" else "GPU", "objective": {
             "aggregate": (f"CVaR alpha={args.alpha}" if args.aggregate == "cvar" else
                           f"states failed + CVaR/(1 + CVaR), CVaR alpha={args.alpha}"),
             "ics": args.ics, "n_ics": n_ics,
