@@ -27,8 +27,11 @@ Methods (--methods), each stopped at --budget-s seconds of wall time after compi
   batched rollout; skipped with a message when evosax is not installed;
 - gradient: Adam on --starts random starts, all starts x initial states in one
   forward-mode batch, gradients truncated after --differentiated-s seconds if given;
-- hybrid: random search for --hybrid-fraction of the budget, then the gradient from its
-  --starts best sets for the rest.
+- hybrid: --hybrid-from (CMA-ES, the default, or random search) for --hybrid-fraction
+  of the budget, then the gradient from the --starts best sets it evaluated for the rest.
+  With the same --seed its first phase is the CMA-ES (or random search) run's own first
+  generations, so the two curves part where the gradient takes over: whether the
+  gradient beats that method's own continuation is read off one figure.
 
 Every method's best set is then judged on the 30 Table 3-layout cells with the
 actuators' physical clip over --verdict-duration seconds (default the scenario's 60 s),
@@ -82,6 +85,8 @@ def _args(argv=None):
                     help="steps per checkpointed chunk of the gradient's rollout (the "
                          "granularity of --differentiated-s; default: the scenario's)")
     ap.add_argument("--hybrid-fraction", type=float, default=0.3)
+    ap.add_argument("--hybrid-from", default="CMA-ES", choices=("CMA-ES", "random search"),
+                    help="the hybrid's first phase (CMA-ES needs evosax)")
     ap.add_argument("--check-truncation", action="store_true")
     ap.add_argument("--mc-samples", type=int, default=1000,
                     help="Monte-Carlo samples (the package's dispersion spec, limits on) "
@@ -135,7 +140,7 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
     if offset is not None:
         trace.wall_s, trace.rollouts, trace.best = (list(offset.wall_s),
                                                     list(offset.rollouts), list(offset.best))
-        trace.best_params = offset.best_params
+        trace.best_params, trace.compile_s = offset.best_params, offset.compile_s
         t0, r0 = offset.wall_s[-1], offset.rollouts[-1]
     res = tuner.run(gains_of(ev.space, params, ev.fixed), ics, budget_s=budget_s - t0)
     h = res.history
@@ -230,12 +235,15 @@ def main(argv=None) -> dict:
         for m in [m for m in methods if m in ("gradient", "hybrid")]:
             print(f"{m} skipped: --aggregate cells is not differentiable")
             methods.remove(m)
-    if "CMA-ES" in methods:
-        try:
-            import evosax  # noqa: F401
-        except ImportError:
+    try:
+        import evosax  # noqa: F401
+    except ImportError:
+        if "CMA-ES" in methods:
             print("CMA-ES skipped: evosax is not installed (pip install .[search])")
             methods.remove("CMA-ES")
+        if "hybrid" in methods and args.hybrid_from == "CMA-ES":
+            print("hybrid: evosax is not installed, so its first phase is random search")
+            args.hybrid_from = "random search"
 
     # Actuator limits on (the scenario default has them off, as the paper does): the
     # objective saturates smoothly at them and the verdicts clip at them.
@@ -278,9 +286,11 @@ def main(argv=None) -> dict:
                 tr = gradient_trace(tuner, ev, starts, ics, args.budget_s, method)
                 grad_iter_s = tr.wall_s[0]
             else:
-                pre = random_search(ev, args.hybrid_fraction * args.budget_s,
-                                    args.population, seed=args.seed + 77,
-                                    keep_top=args.starts)
+                # The same seed as the first phase's own run: the hybrid follows it
+                # until the gradient takes over.
+                front = cma_es if args.hybrid_from == "CMA-ES" else random_search
+                pre = front(ev, args.hybrid_fraction * args.budget_s, args.population,
+                            seed=args.seed, keep_top=args.starts)
                 best = np.stack([p for _, p in pre.top])
                 if len(best) < args.starts:  # fewer draws than starts: pad with random sets
                     best = np.concatenate([best, starts[len(best):]])
@@ -292,10 +302,15 @@ def main(argv=None) -> dict:
                 else:
                     tr = pre
                     print(f"  hybrid: {left:.1f} s left, less than one gradient iteration "
-                          f"({grad_iter_s:.1f} s): its random search alone", flush=True)
+                          f"({grad_iter_s:.1f} s): its {args.hybrid_from} alone",
+                          flush=True)
             compile_s = forward_compile_s + tr.compile_s + (
                 grad_compile_s if method in ("gradient", "hybrid") else 0.0)
-            entries.append({"space": space_name, "method": method, "wall_s": tr.wall_s[-1],
+            entries.append({"space": space_name, "method": method,
+                            **({"hybrid_from": args.hybrid_from,
+                                "gradient_from_s": pre.wall_s[-1]}
+                               if method == "hybrid" else {}),
+                            "wall_s": tr.wall_s[-1],
                             "rollouts": tr.rollouts[-1], "best_objective": tr.best[-1],
                             "steps": len(tr.wall_s), "compile_s": compile_s,
                             # objective states passed (smooth saturation) by the best set

@@ -232,6 +232,29 @@ def test_benchmark_cells_aggregate_runs_only_the_derivative_free_methods(tmp_pat
     assert m["objective_states_passed"] == 1 - failed and failed in (0, 1)
 
 
+def test_benchmark_hybrid_follows_its_first_phase_then_the_gradient(tmp_path):
+    """With the same seed, the hybrid's first phase is the first-phase method's own run;
+    then one gradient iteration from its best sets (the first always runs), which can only
+    keep or lower the best objective so far."""
+    import robust_tuning
+
+    result = robust_tuning.main([
+        "--spaces", "impedance", "--methods", "random search,hybrid",
+        "--hybrid-from", "random search", "--duration", str(TINY),
+        "--verdict-duration", str(TINY), "--budget-s", "0.01", "--population", "3",
+        "--starts", "2", "--ics", "samples:1", "--mc-samples", "0",
+        "--out", str(tmp_path)])
+    search, hybrid = result["methods"]
+    assert hybrid["method"] == "hybrid" and hybrid["hybrid_from"] == "random search"
+    # the same draws through the same compiled evaluator: the same numbers, exactly
+    assert hybrid["trace"]["best"][0] == search["trace"]["best"][0]
+    assert hybrid["gradient_from_s"] == hybrid["trace"]["wall_s"][0]
+    # one population of 3 x 1 state, then one iteration of 2 starts x 1 state
+    assert hybrid["steps"] == 2 and hybrid["rollouts"] == 3 + 2
+    assert hybrid["trace"]["best"][1] <= hybrid["trace"]["best"][0]
+    assert hybrid["compile_s"] > 0
+
+
 def test_benchmark_refuses_bad_arguments(capsys):
     import robust_tuning
 

@@ -266,13 +266,14 @@ class CMAES:
 
 
 def cma_es(evaluate: PopulationEvaluator, budget_s: float, population: int,
-           seed: int = 0, sigma: float = 0.25, **kw) -> SearchTrace:
+           seed: int = 0, sigma: float = 0.25, keep_top: int = 0, **kw) -> SearchTrace:
     """CMA-ES (`CMAES`, compiled before the clock starts), one generation = one batched
-    evaluation, until the budget."""
+    evaluation, until the budget; the trace keeps the `keep_top` best candidates (a
+    hybrid's starts)."""
     opt = CMAES(evaluate.space, population, seed, sigma)
     t0 = time.perf_counter()
     opt.warm_up()
-    trace = SearchTrace("CMA-ES", compile_s=time.perf_counter() - t0)
+    trace = SearchTrace("CMA-ES", compile_s=time.perf_counter() - t0, keep_top=keep_top)
 
     def step(k):
         flat = opt.ask()
