@@ -56,7 +56,7 @@ def _args(argv=None):
 def compare(first, other) -> dict:
     """How the repeat `other` differs from `first` (each: (accumulator leaves, J,
     passed)): elements with any differing accumulator bit, the largest |dJ| / |J|, and
-    the verdicts that differ."""
+    the verdicts that differ, with the median and 90th percentile of |dJ| / |J|."""
     leaves0, J0, passed0 = first
     leaves1, J1, passed1 = other
     n = J0.shape[0]
@@ -67,8 +67,11 @@ def compare(first, other) -> dict:
         differ |= ~same.all(1)
     finite = np.isfinite(J0) & np.isfinite(J1)
     rel = np.abs(J1 - J0)[finite] / np.maximum(np.abs(J0[finite]), np.finfo(float).tiny)
+    q = (lambda p: float(np.quantile(rel, p)) if rel.size else 0.0)
     return {"elements_differing": int(differ.sum()),
             "max_relative_J_difference": float(rel.max()) if rel.size else 0.0,
+            "median_relative_J_difference": q(0.5), "p90_relative_J_difference": q(0.9),
+            "elements_J_differing_over_1e-3": int((rel > 1e-3).sum()),
             "verdicts_flipped": int((passed0 != passed1).sum())}
 
 
