@@ -29,9 +29,12 @@ Methods (--methods), each stopped at --budget-s seconds of wall time after compi
   forward-mode batch, gradients truncated after --differentiated-s seconds if given;
 - hybrid: --hybrid-from (CMA-ES, the default, or random search) for --hybrid-fraction
   of the budget, then the gradient from the --starts best sets it evaluated for the rest.
-  With the same --seed its first phase is the CMA-ES (or random search) run's own first
-  generations, so the two curves part where the gradient takes over: whether the
-  gradient beats that method's own continuation is read off one figure.
+  With the same --seed, on a deterministic device (a CPU, or a GPU with --deterministic),
+  its first phase is the CMA-ES (or random search) run's own first generations, so the
+  two curves part where the gradient takes over: whether the gradient beats that
+  method's own continuation is read off one figure. On a GPU without --deterministic
+  sums may run in a different order each time, and a 60 s capture amplifies that, so
+  same-seed CMA-ES runs part after their first generation (benchmarks/determinism.py).
 
 Every method's best set is then judged on the 30 Table 3-layout cells with the
 actuators' physical clip over --verdict-duration seconds (default the scenario's 60 s),
@@ -92,6 +95,10 @@ def _args(argv=None):
                     help="Monte-Carlo samples (the package's dispersion spec, limits on) "
                          "on which every best set and the defaults are judged; 0: none")
     ap.add_argument("--float64", action="store_true")
+    ap.add_argument("--deterministic", action="store_true",
+                    help="XLA's deterministic GPU ops: a seed gives the same search on a "
+                         "GPU, at several times the evaluation time "
+                         "(benchmarks/determinism.py)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default="benchmarks/results")
@@ -211,10 +218,31 @@ def montecarlo_success(args, scenario, entries, set_tables) -> dict | None:
                                   summary["defaults"]["success"]["high"]]}
 
 
+DETERMINISTIC_OPS = "--xla_gpu_deterministic_ops=true"
+
+
+def _request_deterministic_ops() -> None:
+    """Adds XLA's deterministic-ops flag to XLA_FLAGS. XLA reads the flags when JAX's
+    backends start, so in a process where they already have, the flag cannot take effect:
+    that is an error, not a silent non-deterministic run."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if DETERMINISTIC_OPS in flags.split():
+        return
+    from jax._src import xla_bridge
+
+    started = getattr(xla_bridge, "backends_are_initialized", lambda: False)()
+    if started:
+        raise SystemExit(f"--deterministic: JAX has already started in this process; set "
+                         f"XLA_FLAGS={DETERMINISTIC_OPS} before it starts instead")
+    os.environ["XLA_FLAGS"] = f"{flags} {DETERMINISTIC_OPS}".strip()
+
+
 def main(argv=None) -> dict:
     args = _args(argv)
     if args.float64:
         os.environ["JAX_ENABLE_X64"] = "1"
+    if args.deterministic:
+        _request_deterministic_ops()
     import jax
 
     from diffcapture import (PopulationEvaluator, Scenario, TuneOptions, Tuner,
@@ -361,6 +389,8 @@ def main(argv=None) -> dict:
     montecarlo = montecarlo_success(args, scenario, entries, set_tables)
     result = {
         "benchmark": "robust tuning at equal wall time", **run_environment(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "deterministic_ops": DETERMINISTIC_OPS in os.environ.get("XLA_FLAGS", "").split(),
         "scale": "CPU" if dev.platform == "cpu" else "GPU", "objective": {
             "aggregate": (f"CVaR alpha={args.alpha}" if args.aggregate == "cvar" else
                           f"states failed + CVaR/(1 + CVaR), CVaR alpha={args.alpha}"),

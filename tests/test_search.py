@@ -5,6 +5,7 @@ benchmark's JSON on a tiny run."""
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -253,6 +254,25 @@ def test_benchmark_hybrid_follows_its_first_phase_then_the_gradient(tmp_path):
     assert hybrid["steps"] == 2 and hybrid["rollouts"] == 3 + 2
     assert hybrid["trace"]["best"][1] <= hybrid["trace"]["best"][0]
     assert hybrid["compile_s"] > 0
+
+
+def test_deterministic_flag_is_added_before_jax_starts_and_refused_after(monkeypatch):
+    """--deterministic puts XLA's deterministic-ops flag into XLA_FLAGS (once) while the
+    backends have not started; in this process they have, so the benchmark refuses it by
+    name rather than run without it."""
+    import robust_tuning
+    from jax._src import xla_bridge
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_triton_gemm_any=true")
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: False)
+    robust_tuning._request_deterministic_ops()
+    robust_tuning._request_deterministic_ops()
+    assert os.environ["XLA_FLAGS"].split() == ["--xla_gpu_triton_gemm_any=true",
+                                               robust_tuning.DETERMINISTIC_OPS]
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
+    with pytest.raises(SystemExit, match="--deterministic"):
+        robust_tuning.main(["--deterministic", "--mc-samples", "0"])
 
 
 def test_benchmark_refuses_bad_arguments(capsys):
