@@ -79,10 +79,9 @@ def main(argv=None) -> dict:
     args = _args(argv)
     import jax
 
-    from diffcapture import (Scenario, make_gains, random_params, run_environment,
-                             search_space, gains_of, table3_layout, target_states)
-    from diffcapture.batch import run_batch
-    from diffcapture.evaluation import evaluate
+    from diffcapture import (Scenario, evaluate, gains_of, make_gains, random_params,
+                             run_batch, run_environment, search_space, table3_layout,
+                             target_states)
 
     scenario = Scenario()
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators,

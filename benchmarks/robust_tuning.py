@@ -120,23 +120,6 @@ def _args(argv=None):
     return args
 
 
-def _ics(text: str, scenario):
-    """The objective's initial states. "table3-feasible" leaves out the cells that the
-    impulse bound (`diffcapture.envelope`) rules out for any gains: their penalties
-    cannot be lowered, and in a mean or a CVaR they would outweigh the cells that can."""
-    import jax
-
-    from diffcapture import ic_samples, layout_feasible, table3_layout, target_states
-
-    if text.startswith("table3"):
-        states = target_states(*table3_layout().states())
-        if text == "table3-feasible":
-            keep = layout_feasible(scenario, table3_layout()).ravel()
-            states = jax.tree_util.tree_map(lambda x: x[keep], states)
-        return states
-    return ic_samples(int(text.split(":")[1]), seed=1, dtype=np.float64)
-
-
 def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: str,
                    offset=None):
     """The Tuner's run from flat starts (S, P), as a SearchTrace continuing `offset`."""
@@ -250,7 +233,7 @@ def main(argv=None) -> dict:
                              make_gains, random_params, random_search, search_space,
                              SEARCH_SPACES, layout_feasible, table3_layout,
                              table3_pass_counts, gains_toml_text, tables_from_gains,
-                             run_environment)
+                             run_environment, objective_states)
 
     spaces = [s for s in args.spaces.split(",") if s]
     methods = [m for m in args.methods.split(",") if m]
@@ -279,7 +262,7 @@ def main(argv=None) -> dict:
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
     bundle = build_model(scenario)
     dev = jax.devices()[0]
-    ics = _ics(args.ics, scenario)
+    ics = objective_states(args.ics, scenario)
     n_ics = int(ics.vx.shape[0])
     entries, checks = [], {}
     for space_name in spaces:

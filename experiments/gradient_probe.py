@@ -56,12 +56,8 @@ def main(argv=None) -> dict:
     import jax
 
     from diffcapture import (PopulationEvaluator, Scenario, SEARCH_SPACES, TuneOptions,
-                             Tuner, build_model, gains_of, run_environment, search_space)
-
-    sys_path = Path(__file__).resolve().parent.parent / "benchmarks"
-    import sys
-    sys.path.insert(0, str(sys_path))
-    from robust_tuning import _ics
+                             Tuner, build_model, gains_of, objective_states,
+                             run_environment, search_space)
 
     run = json.loads(Path(args.result).read_text())
     entries = [e for e in run["methods"] if e["method"] == args.method
@@ -78,7 +74,7 @@ def main(argv=None) -> dict:
     space = search_space(entry["space"], scenario.arms.n_arms)
     duration = args.duration or run["objective"]["duration_s"]
     alpha = run["args"]["alpha"]
-    ics = _ics(run["objective"]["ics"], scenario)
+    ics = objective_states(run["objective"]["ics"], scenario)
     options = TuneOptions(duration=duration, gradient="forward", per_arm=per_arm,
                           tune_base_pd=pd, chunk_steps=run["args"].get("chunk_steps"))
     x0 = np.asarray(entry["best_params"], float)

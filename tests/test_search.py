@@ -22,6 +22,7 @@ from diffcapture.montecarlo import wilson_interval
 from diffcapture.objective import cvar, simulate_truncated
 from diffcapture.rollout import simulate
 from diffcapture.search import (PopulationEvaluator, SearchTrace, cells_objective,
+                                objective_states,
                                 random_params, run_to_budget, search_space, space_box)
 from diffcapture.tune_options import TuneOptions
 
@@ -273,6 +274,25 @@ def test_deterministic_flag_is_added_before_jax_starts_and_refused_after(monkeyp
     monkeypatch.setattr(xla_bridge, "backends_are_initialized", lambda: True)
     with pytest.raises(SystemExit, match="--deterministic"):
         robust_tuning.main(["--deterministic", "--mc-samples", "0"])
+
+
+def test_objective_states_by_name(scenario):
+    """The layout's 30 cells, the 20 of them the impulse bound allows at the default pose
+    (the cells `layout_feasible` marks, in layout order), or N samples; anything else is
+    refused naming the field."""
+    from diffcapture.conditions import table3_layout
+    from diffcapture.envelope import layout_feasible
+
+    every = objective_states("table3", scenario)
+    feasible = objective_states("table3-feasible", scenario)
+    keep = layout_feasible(scenario, table3_layout()).ravel()
+    assert every.vx.shape == (30,) and feasible.vx.shape == (int(keep.sum()),) == (20,)
+    np.testing.assert_array_equal(np.asarray(feasible.vx), np.asarray(every.vx)[keep])
+    np.testing.assert_array_equal(np.asarray(feasible.rate), np.asarray(every.rate)[keep])
+    assert objective_states("samples:3", scenario).vx.shape == (3,)
+    for bad in ("samples:0", "samples:x", "table2", ""):
+        with pytest.raises(ValueError, match="ics"):
+            objective_states(bad, scenario)
 
 
 def test_benchmark_refuses_bad_arguments(capsys):

@@ -102,6 +102,28 @@ def cells_objective(cvar_value: np.ndarray, failed: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(squashed), np.asarray(failed, float) + squashed, np.inf)
 
 
+def objective_states(spec: str, scenario: Scenario) -> TargetInitialState:
+    """The target initial states a robust objective averages over, by name:
+    "table3" (the 30 cells of the Table 3 layout), "table3-feasible" (those the impulse
+    bound of `diffcapture.envelope` allows at this scenario's pose: the others' penalties
+    cannot be lowered by any gains, and in a mean or a CVaR they would outweigh the cells
+    that can) or "samples:N" (N states drawn over the layout's ranges, seed 1)."""
+    from diffcapture.conditions import ic_samples, table3_layout
+    from diffcapture.envelope import layout_feasible
+
+    if spec in ("table3", "table3-feasible"):
+        states = target_states(*table3_layout().states())
+        if spec == "table3-feasible":
+            keep = layout_feasible(scenario, table3_layout()).ravel()
+            states = jax.tree_util.tree_map(lambda x: x[keep], states)
+        return states
+    n = spec[len("samples:"):] if spec.startswith("samples:") else ""
+    if not (n.isdigit() and int(n) >= 1):
+        raise ValueError(f"ics: {spec!r} is out of range: allowed \"table3-feasible\", "
+                         f"\"table3\" or \"samples:N\" with N >= 1")
+    return ic_samples(int(n), seed=1, dtype=np.float64)
+
+
 class PopulationEvaluator:
     """The robust objective of many gain sets, forward only: each set on every target
     initial state, all in one `run_batch` (smooth saturation, the tuner's), scored on the
