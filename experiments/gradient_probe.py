@@ -37,6 +37,9 @@ def _args(argv=None):
     ap.add_argument("--steps", default="0.0001,0.001,0.01,0.03,0.1,0.3")
     ap.add_argument("--duration", type=float, default=None,
                     help="simulated seconds (default: the run's objective duration)")
+    ap.add_argument("--gradient-from", default=None,
+                    help="an earlier probe's JSON of the same set: reuse its gradient "
+                         "(and skip computing it) to probe more steps")
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--out", default="runs/gradient_probe.json")
     args = ap.parse_args(argv)
@@ -80,12 +83,20 @@ def main(argv=None) -> dict:
     x0 = np.asarray(entry["best_params"], float)
     ev = PopulationEvaluator(scenario, space, options, ics, alpha=alpha)
 
-    tuner = Tuner(build_model(scenario), options, alpha=alpha)
     t0 = time.perf_counter()
-    m = tuner.evaluate(gains_of(space, x0[None], ev.fixed), ics)
+    if args.gradient_from:
+        earlier = json.loads(Path(args.gradient_from).read_text())
+        if earlier["source"] != {"file": Path(args.result).name, "space": entry["space"],
+                                 "method": entry["method"],
+                                 "best_objective_there": entry["best_objective"]}:
+            raise SystemExit(f"--gradient-from: {args.gradient_from} probed another set")
+        g, loss0_tuner = np.asarray(earlier["gradient"]), earlier["loss_at_set"]["tuner"]
+    else:
+        tuner = Tuner(build_model(scenario), options, alpha=alpha)
+        m = tuner.evaluate(gains_of(space, x0[None], ev.fixed), ics)
+        g = np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float)[0]
+        loss0_tuner = float(np.asarray(m["loss"])[0])
     grad_s = time.perf_counter() - t0
-    g = np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float)[0]
-    loss0_tuner = float(np.asarray(m["loss"])[0])
     norm = float(np.linalg.norm(g))
     direction = -g / norm
     h = np.asarray(args.step_values)
@@ -105,6 +116,8 @@ def main(argv=None) -> dict:
            "fd_slopes": ((loss[1:] - loss[0]) / h).tolist(),
            "states_passed_at_steps": (res["pass_fraction"][1:] * ev.n_ics).round().tolist(),
            "states_passed_at_set": float(round(res["pass_fraction"][0] * ev.n_ics)),
+           "gradient_from": (Path(args.gradient_from).name if args.gradient_from
+                             else None),
            "wall_s": {"gradient_with_compile": grad_s, "probe_with_compile": probe_s}}
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,7 @@ import pytest
 from diffcapture import Scenario, cli
 from diffcapture.batch import ChunkLayout, IncompleteSweep, run_batch
 from diffcapture.progress import ProgressBar
+from diffcapture.signals import SIGNAL_INDEX
 from diffcapture.conditions import (TABLE3_RATES_DEG_S, TABLE3_SPEEDS_CM_S, table3_layout,
                                     target_states)
 from diffcapture.errors import (EmptyRangeError, InvalidGainError, NegativeGainError,
@@ -223,6 +224,26 @@ def test_grid_outputs(scenario, uninterrupted):
     assert not res.evaluation.passed.any() and not (out / "best.toml").exists()
     # The rollout itself is physical: every set started in contact and moved the target.
     assert np.all(res.evaluation.terms[:, -2] > 0.04) and not res.evaluation.diverged.any()
+    for col in ("target_vx_end_cm_s", "target_vy_end_cm_s", "target_rate_end_deg_s"):
+        assert col in header
+
+
+def test_target_end_velocity_is_the_targets_own(scenario, bundle, uninterrupted):
+    """The final velocity components are the target's (its dofs are the last three), and
+    their magnitude is the final speed requirement 4 judges, measured one step earlier:
+    they differ by at most what the plates' peak forces can change in one step."""
+    res, _ = uninterrupted
+    assert bundle.layout.target_dofs.tolist() == [bundle.nv - 3, bundle.nv - 2, bundle.nv - 1]
+    acc = res.run.result.accumulators_tree()
+    speed = np.asarray(acc.final[..., SIGNAL_INDEX["target_speed"]])
+    peak = np.asarray(acc.peak[..., SIGNAL_INDEX["contact_force_arm1"]]
+                      + acc.peak[..., SIGNAL_INDEX["contact_force_arm2"]])
+    end = res.evaluation.target_end
+    one_step = scenario.simulation.dt * peak / scenario.target.mass
+    change = np.abs(np.hypot(end[:, 0], end[:, 1]) - speed)
+    assert np.all(change <= one_step) and np.all(speed > 0.04)  # moving, head-on
+    # the target came in along -x: after 0.2 s it still moves that way, not sideways
+    assert np.all(end[:, 0] < 0) and np.all(np.abs(end[:, 1]) < np.abs(end[:, 0]))
 
 
 def test_best_set_is_the_passing_one_with_smallest_J(scenario, uninterrupted, tmp_path):
@@ -262,6 +283,7 @@ def test_diverged_element_is_marked_and_changes_nothing_else(scenario, uninterru
     row = ev.rows()[1]
     assert row["diverged"] and row["diverged_at"] == ev.diverged_at[1]
     assert np.isnan(row["J"]) and np.isnan(ev.rows()[0]["diverged_at"])
+    assert np.isnan(row["target_vy_end_cm_s"]) and np.isfinite(ev.rows()[0]["target_vy_end_cm_s"])
     for k, v in run.result.accumulators.items():
         np.testing.assert_array_equal(v[0], res.run.result.accumulators[k][0], err_msg=k)
 

@@ -40,10 +40,16 @@ class Evaluation:
     J: np.ndarray
     diverged_at: np.ndarray | None = None
     not_judged: tuple[str, ...] = ()
+    # (n, 3): the target's velocity at the end, inertial vx, vy (m/s) and rate (rad/s);
+    # NaN for a diverged element. The plates push along x, so vy is the drift along
+    # their faces that frictionless contact cannot take out (requirement 4 judges the
+    # speed, this says which way it points).
+    target_end: np.ndarray | None = None
 
     def rows(self) -> list[dict]:
         """One flat dict per element: each requirement's pass and margin, the verdict,
-        hold time, contact-loss times, each Eq. 16 term and J."""
+        hold time, contact-loss times, each Eq. 16 term and J, and the target's final
+        velocity components."""
         out = []
         for i in range(len(self.passed)):
             row = {}
@@ -61,6 +67,11 @@ class Evaluation:
             for j, term in enumerate(COST_TERMS):
                 row[term] = float(self.terms[i, j])
             row["J"] = float(self.J[i])
+            if self.target_end is not None:
+                vx, vy, rate = self.target_end[i]
+                row.update({"target_vx_end_cm_s": 100 * float(vx),
+                            "target_vy_end_cm_s": 100 * float(vy),
+                            "target_rate_end_deg_s": float(np.degrees(rate))})
             out.append(row)
         return out
 
@@ -84,9 +95,11 @@ def evaluate(result: RolloutResult, scenario: Scenario) -> Evaluation:
     lost = np.asarray(contact_lost_at(acc, duration, dt), float)
     lost = np.where(diverged[:, None], np.nan, lost)
     at = np.where(diverged, np.asarray(result.diverged_at, float), np.nan)
+    # The target's three velocity coordinates are the last of qvel (mjcf's order).
+    end = np.where(diverged[:, None], np.nan, np.asarray(result.final_qvel, float)[:, -3:])
     return Evaluation(met=met, margins=margins, passed=passed, hold_from=hold,
                       contact_lost_at=lost, diverged=diverged, terms=terms, J=J,
-                      diverged_at=at)
+                      diverged_at=at, target_end=end)
 
 
 def without_judging(ev: Evaluation, names: tuple[str, ...]) -> Evaluation:

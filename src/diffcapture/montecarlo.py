@@ -190,10 +190,12 @@ def sample_scenario(scenario: Scenario, samples: Samples, i: int,
 
 
 def _take(ev: Evaluation, lo: int, hi: int) -> Evaluation:
-    return Evaluation(**{f.name: ({k: v[lo:hi] for k, v in getattr(ev, f.name).items()}
-                                  if isinstance(getattr(ev, f.name), dict)
-                                  else getattr(ev, f.name)[lo:hi])
-                         for f in dataclasses.fields(ev)})
+    def part(v):
+        if isinstance(v, dict):
+            return {k: x[lo:hi] for k, x in v.items()}
+        return v if v is None or isinstance(v, tuple) else v[lo:hi]
+
+    return Evaluation(**{f.name: part(getattr(ev, f.name)) for f in dataclasses.fields(ev)})
 
 
 def run_montecarlo(scenario: Scenario, samples: Samples,
