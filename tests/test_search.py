@@ -302,3 +302,40 @@ def test_benchmark_refuses_bad_arguments(capsys):
         robust_tuning.main(["--alpha", "2"])
     assert e.value.code == 2
     assert "--alpha" in capsys.readouterr().err
+
+
+def test_determinism_compare_finds_every_kind_of_difference():
+    """benchmarks/determinism.py's comparison on constructed repeats: one element's
+    accumulator bit, a relative J change and a verdict flip are each counted; equal NaNs
+    are not a difference."""
+    import determinism
+
+    leaves = [np.array([[1.0, np.nan], [2.0, 3.0], [4.0, 5.0]])]
+    J = np.array([10.0, 20.0, 40.0])
+    passed = np.array([True, False, True])
+    same = determinism.compare((leaves, J, passed), ([leaves[0].copy()], J.copy(),
+                                                      passed.copy()))
+    assert same["elements_differing"] == 0 and same["max_relative_J_difference"] == 0.0
+    other = leaves[0].copy()
+    other[1, 1] = np.nextafter(3.0, 4.0)  # one ulp in element 1
+    d = determinism.compare((leaves, J, passed),
+                            ([other], np.array([10.0, 21.0, 40.0]),
+                             np.array([True, True, True])))
+    assert d["elements_differing"] == 1 and d["verdicts_flipped"] == 1
+    assert abs(d["max_relative_J_difference"] - 0.05) <= EXACT
+    assert d["elements_J_differing_over_1e-3"] == 1
+
+
+def test_determinism_benchmark_on_the_cpu_repeats_bit_for_bit(tmp_path):
+    """A tiny run of the script: its JSON names the device and the flags, and on the CPU
+    (XLA's CPU backend sums in a fixed order) the repeats are identical."""
+    import determinism
+
+    result = determinism.main(["--sets", "1", "--duration", str(TINY), "--repeats", "2",
+                               "--out", str(tmp_path)])
+    saved = json.loads(next(tmp_path.glob("determinism-*.json")).read_text())
+    assert saved["device"] == result["device"] and "xla_flags" in saved
+    assert saved["batch"]["elements"] == 30 and len(saved["wall_s"]) == 2
+    if result["platform"] == "cpu":
+        assert saved["bitwise_reproducible"]
+        assert saved["versus_first_repeat"][0]["elements_differing"] == 0
