@@ -26,7 +26,11 @@ Methods (--methods), each stopped at --budget-s seconds of wall time after compi
 - CMA-ES (evosax, `pip install .[search]`): one generation of --population = one
   batched rollout; skipped with a message when evosax is not installed;
 - gradient: Adam on --starts random starts, all starts x initial states in one
-  forward-mode batch, gradients truncated after --differentiated-s seconds if given;
+  forward-mode batch, gradients truncated after --differentiated-s seconds if given; with
+  --line-search STEPS, steepest descent instead, each step trying those step sizes along
+  -g/|g| at every start in one batched forward evaluation
+  (`diffcapture.line_search_descent`; the objective is only piecewise smooth, so a fixed
+  step is a gamble);
 - hybrid: --hybrid-from (CMA-ES, the default, or random search) for --hybrid-fraction
   of the budget, then the gradient from the --starts best sets it evaluated for the rest.
   With the same --seed, on a deterministic device (a CPU, or a GPU with --deterministic),
@@ -83,6 +87,10 @@ def _args(argv=None):
     ap.add_argument("--population", type=int, default=32)
     ap.add_argument("--starts", type=int, default=12)
     ap.add_argument("--lr", type=float, default=0.1, help="Adam's step in log-gain space")
+    ap.add_argument("--line-search", default=None,
+                    help="comma-separated step sizes (log-gain units, e.g. 0.01,0.03,0.1): "
+                         "the gradient and the hybrid descend along the gradient with a "
+                         "batched line search over them instead of Adam")
     ap.add_argument("--differentiated-s", type=float, default=None)
     ap.add_argument("--chunk-steps", type=int, default=None,
                     help="steps per checkpointed chunk of the gradient's rollout (the "
@@ -103,7 +111,15 @@ def _args(argv=None):
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
-    checks = [("--budget-s", args.budget_s > 0, "a number of seconds > 0"),
+    try:
+        args.line_search_steps = (tuple(float(x) for x in args.line_search.split(",") if x)
+                                  if args.line_search else None)
+    except ValueError:
+        args.line_search_steps = ()
+    checks = [("--line-search", args.line_search_steps is None
+               or (args.line_search_steps and min(args.line_search_steps) > 0),
+               "comma-separated numbers > 0"),
+              ("--budget-s", args.budget_s > 0, "a number of seconds > 0"),
               ("--alpha", 0 < args.alpha <= 1, "0 < alpha <= 1"),
               ("--population", args.population >= 2, "an integer >= 2"),
               ("--starts", args.starts >= 1, "an integer >= 1"),
@@ -121,9 +137,13 @@ def _args(argv=None):
 
 
 def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: str,
-                   offset=None):
-    """The Tuner's run from flat starts (S, P), as a SearchTrace continuing `offset`."""
-    from diffcapture import SearchTrace, gains_of
+                   offset=None, line_search: tuple[float, ...] | None = None):
+    """The Tuner's run from flat starts (S, P), as a SearchTrace continuing `offset`:
+    Adam, or with `line_search` steepest descent along the Tuner's gradient with those
+    step sizes tried in one batch (`diffcapture.line_search_descent`)."""
+    import jax
+
+    from diffcapture import SearchTrace, gains_of, line_search_descent
 
     trace = SearchTrace(method)
     t0, r0 = 0.0, 0
@@ -132,6 +152,14 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
                                                     list(offset.rollouts), list(offset.best))
         trace.best_params, trace.compile_s = offset.best_params, offset.compile_s
         t0, r0 = offset.wall_s[-1], offset.rollouts[-1]
+    if line_search:
+        def gradient(flat):
+            m = tuner.evaluate(gains_of(ev.space, flat, ev.fixed), ics)
+            return (np.asarray(m["loss"], float),
+                    np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float))
+
+        return line_search_descent(ev, gradient, params, budget_s, steps=line_search,
+                                   trace=trace, offset_s=t0, offset_rollouts=r0)
     res = tuner.run(gains_of(ev.space, params, ev.fixed), ics, budget_s=budget_s - t0)
     h = res.history
     elapsed = t0
@@ -286,6 +314,8 @@ def main(argv=None) -> dict:
                           differentiated_s=args.differentiated_s)
             t0 = time.perf_counter()
             tuner.evaluate(gains_of(space, starts, ev.fixed), ics)  # compiles the step
+            if args.line_search_steps:  # and the line search's batch of candidates
+                ev(np.repeat(starts, len(args.line_search_steps), axis=0))
             grad_compile_s = time.perf_counter() - t0
         for method in methods:
             print(f"{space_name}: {method}, budget {args.budget_s} s", flush=True)
@@ -294,7 +324,8 @@ def main(argv=None) -> dict:
             elif method == "CMA-ES":
                 tr = cma_es(ev, args.budget_s, args.population, seed=args.seed)
             elif method == "gradient":
-                tr = gradient_trace(tuner, ev, starts, ics, args.budget_s, method)
+                tr = gradient_trace(tuner, ev, starts, ics, args.budget_s, method,
+                                    line_search=args.line_search_steps)
                 grad_iter_s = tr.wall_s[0]
             else:
                 # The same seed as the first phase's own run: the hybrid follows it
@@ -309,7 +340,7 @@ def main(argv=None) -> dict:
                 left = args.budget_s - pre.wall_s[-1]
                 if grad_iter_s is None or grad_iter_s <= left:
                     tr = gradient_trace(tuner, ev, best, ics, args.budget_s, method,
-                                        offset=pre)
+                                        offset=pre, line_search=args.line_search_steps)
                 else:
                     tr = pre
                     print(f"  hybrid: {left:.1f} s left, less than one gradient iteration "
@@ -321,6 +352,11 @@ def main(argv=None) -> dict:
                             **({"hybrid_from": args.hybrid_from,
                                 "gradient_from_s": pre.wall_s[-1]}
                                if method == "hybrid" else {}),
+                            **({"descent": ("line search over steps "
+                                            f"{list(args.line_search_steps)}"
+                                            if args.line_search_steps
+                                            else f"Adam, lr {args.lr}")}
+                               if method in ("gradient", "hybrid") else {}),
                             "wall_s": tr.wall_s[-1],
                             "rollouts": tr.rollouts[-1], "best_objective": tr.best[-1],
                             "steps": len(tr.wall_s), "compile_s": compile_s,

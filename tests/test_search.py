@@ -4,6 +4,7 @@ benchmark's JSON on a tiny run."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -107,6 +108,24 @@ def test_evaluator_scores_every_set_on_every_state(evaluator):
     # alpha = 0.5 of two states: the worse of the two
     np.testing.assert_allclose(out["loss"], out["per_ic"].max(1), rtol=EXACT)
     assert evaluator.rollouts == 6
+
+
+def test_evaluator_scores_what_the_tuner_differentiates(scenario, bundle, evaluator):
+    """The forward evaluator and the Tuner score one objective: for a run shorter than
+    the hold time neither judges the hold, so the two agree on the same sets and states.
+    Tolerance: two separately compiled float64 programs (a batched scan against the
+    tuner's checkpointed one) of 10 steps, summing in different orders; 1e-9 of the loss
+    leaves room for the contact dynamics to amplify that rounding."""
+    from diffcapture import Tuner, gains_of
+
+    params = random_params(evaluator.space, 2, seed=5)
+    ours = evaluator(params)
+    options = dataclasses.replace(evaluator.options, per_arm=False, tune_base_pd=True,
+                                  gradient="forward")
+    tuner = Tuner(bundle, options, alpha=evaluator.alpha)
+    theirs = tuner.evaluate(gains_of(evaluator.space, params, evaluator.fixed),
+                            evaluator.ics)
+    np.testing.assert_allclose(ours["loss"], np.asarray(theirs["loss"]), rtol=1e-9)
 
 
 def test_cells_objective_puts_the_states_passed_first():
@@ -257,6 +276,25 @@ def test_benchmark_hybrid_follows_its_first_phase_then_the_gradient(tmp_path):
     assert hybrid["compile_s"] > 0
 
 
+def test_benchmark_gradient_with_a_line_search(tmp_path):
+    """--line-search: each step is one gradient at every start and the objective at every
+    step size along it, in one batch; the entry says which descent ran."""
+    import robust_tuning
+
+    result = robust_tuning.main([
+        "--spaces", "impedance", "--methods", "gradient", "--line-search", "0.01,0.1",
+        "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
+        "--starts", "2", "--ics", "samples:1", "--mc-samples", "0",
+        "--out", str(tmp_path)])
+    (m,) = result["methods"]
+    assert m["descent"] == "line search over steps [0.01, 0.1]"
+    # one step: 2 starts x 1 state, differentiated once and at 2 step sizes
+    assert m["steps"] == 1 and m["rollouts"] == 2 * (1 + 2)
+    assert np.isfinite(m["best_objective"])
+    with pytest.raises(SystemExit):
+        robust_tuning.main(["--line-search", "0.1,-1"])
+
+
 def test_deterministic_flag_is_added_before_jax_starts_and_refused_after(monkeypatch):
     """--deterministic puts XLA's deterministic-ops flag into XLA_FLAGS (once) while the
     backends have not started; in this process they have, so the benchmark refuses it by
@@ -339,3 +377,69 @@ def test_determinism_benchmark_on_the_cpu_repeats_bit_for_bit(tmp_path):
     if result["platform"] == "cpu":
         assert saved["bitwise_reproducible"]
         assert saved["versus_first_repeat"][0]["elements_differing"] == 0
+
+
+class _Quadratic:
+    """A stand-in for PopulationEvaluator: |x - c|^2 in the impedance space's box, c its
+    centre, `n_ics` objective states a set; it keeps what it was asked to evaluate."""
+
+    def __init__(self):
+        self.space = search_space("impedance", 2)
+        lo, hi = space_box(self.space)
+        self.centre, self.n_ics, self.asked = (lo + hi) / 2, 2, []
+
+    def __call__(self, flat):
+        self.asked.append(np.array(flat))
+        return {"loss": ((np.asarray(flat) - self.centre) ** 2).sum(1)}
+
+    def gradient(self, flat):
+        return ((flat - self.centre) ** 2).sum(1), 2 * (np.asarray(flat) - self.centre)
+
+
+def _ticking_clock():
+    """Each step of run_to_budget "takes" exactly 1 s (it reads the clock twice)."""
+    k = iter(range(1000))
+    return lambda: float(next(k))
+
+
+def test_line_search_descent_takes_the_largest_step_that_lowers_and_counts():
+    from diffcapture.search import line_search_descent
+
+    ev = _Quadratic()
+    lo, hi = space_box(ev.space)
+    far = lo + 0.1 * (hi - lo)
+    d0 = float(np.linalg.norm(far - ev.centre))
+    assert d0 > 3.0
+    # the second start sits at the minimum: g = 0, no direction, and nothing non-finite
+    trace = line_search_descent(ev, ev.gradient, np.stack([far, ev.centre]), budget_s=2.5,
+                                steps=(0.01, 0.1, 1.0), clock=_ticking_clock())
+    assert len(trace.best) == 2 and trace.best == [0.0, 0.0]
+    # each step: 2 starts x 2 states, once with the gradient and at 3 step sizes
+    assert trace.rollouts == [16, 32]
+    # the far start moved 1.0 straight at the centre each step (the box does not clip)
+    first, second = (a[0:3] for a in ev.asked)  # the far start's candidates
+    np.testing.assert_allclose(np.linalg.norm(first - far, axis=1), [0.01, 0.1, 1.0],
+                               rtol=1e-12)
+    after_one = far + (ev.centre - far) / d0  # where step 1 took it
+    np.testing.assert_allclose(np.linalg.norm(second - after_one, axis=1),
+                               [0.01, 0.1, 1.0], rtol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(second[2] - ev.centre), d0 - 2.0, rtol=1e-12)
+    with pytest.raises(ValueError, match="steps"):
+        line_search_descent(ev, ev.gradient, far[None], budget_s=1.0, steps=())
+
+
+def test_line_search_descent_stays_and_shrinks_when_no_step_lowers():
+    """A gradient that points uphill (the sign flipped): no candidate is better, so the
+    point stays where it is and its step sizes shrink by `shrink` each step."""
+    from diffcapture.search import line_search_descent
+
+    ev = _Quadratic()
+    lo, hi = space_box(ev.space)
+    x0 = (lo + 0.3 * (hi - lo))[None]
+    uphill = lambda x: (lambda loss, g: (loss, -g))(*ev.gradient(x))  # noqa: E731
+    trace = line_search_descent(ev, uphill, x0, budget_s=2.5, steps=(0.5,), shrink=3.0,
+                                clock=_ticking_clock())
+    loss0 = float(((x0 - ev.centre) ** 2).sum())
+    assert trace.best == [loss0, loss0]
+    np.testing.assert_allclose([np.linalg.norm(a[0] - x0[0]) for a in ev.asked],
+                               [0.5, 0.5 / 3.0], rtol=1e-12)

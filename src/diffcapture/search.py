@@ -1,6 +1,7 @@
 """Searches over gain sets that widen the capture envelope, on one objective and one
-batched evaluator: random search, CMA-ES (evosax, an optional dependency) and gradient
-descent (`tune.Tuner`), each run to the same wall-time budget.
+batched evaluator: random search, CMA-ES (evosax, an optional dependency), gradient
+descent (`tune.Tuner`) and steepest descent with a batched line search
+(`line_search_descent`), each run to the same wall-time budget.
 
 The objective of a gain set is the tuner's (Eq. 15's J plus the Section 4.1 penalties,
 actuator limits on, smooth saturation) aggregated over a set of target initial states by
@@ -27,8 +28,7 @@ from diffcapture.conditions import TargetInitialState, target_states
 from diffcapture.control import BASE_PD_FIELDS, IMPEDANCE_FIELDS, Gains, make_gains
 from diffcapture.cost import cost_eq15
 from diffcapture.evaluation import evaluate
-from diffcapture.objective import GainSpace, cvar, requirement_penalty
-from diffcapture.requirements import REQUIREMENTS, requirement_margins
+from diffcapture.objective import GainSpace, cvar, judged_margins, requirement_penalty
 from diffcapture.scenario import Scenario
 from diffcapture.tune_options import TuneOptions
 
@@ -173,8 +173,8 @@ class PopulationEvaluator:
         """(J + P, passes every requirement) of every rollout of a result."""
         acc = result.accumulators_tree()
         J, _ = cost_eq15(acc, self.scenario, self.duration)
-        margins = requirement_margins(acc, self.scenario, self.duration)
-        m = jnp.stack([margins[r] for r in REQUIREMENTS], -1)
+        # The tuner's margins: a run shorter than the hold time does not judge the hold.
+        m = judged_margins(acc, self.scenario, self.duration)
         penalty = jax.vmap(lambda mi, ei: requirement_penalty(
             mi, ei, self.duration, self.options))(m, jnp.asarray(acc.excess))
         bad = np.asarray(result.diverged, bool)
@@ -302,6 +302,57 @@ def cma_es(evaluate: PopulationEvaluator, budget_s: float, population: int,
         losses = evaluate(flat)["loss"]
         opt.tell(losses)
         return population * evaluate.n_ics, losses, flat
+
+    return run_to_budget(step, budget_s, trace, **kw)
+
+
+def line_search_descent(evaluate: PopulationEvaluator,
+                        gradient: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                        starts: np.ndarray, budget_s: float,
+                        steps: tuple[float, ...] = (0.01, 0.03, 0.1), shrink: float = 3.0,
+                        trace: SearchTrace | None = None, **kw) -> SearchTrace:
+    """Steepest descent with a batched line search, from flat starts (S, P), until the
+    budget. Each step takes the objective and its gradient at the S points
+    (`gradient(flat) -> (loss (S,), grad (S, P))`, e.g. the Tuner's forward mode), then
+    evaluates x - h * scale * g / |g| for every h of `steps` (log-gain units, clipped to
+    `space_box`) at all S points in one batched forward evaluation. A point moves to its
+    best candidate if that is lower than where it is, else its scale shrinks by
+    `shrink`.
+
+    Why not a fixed step (Adam): the objective of a 60 s capture is only piecewise
+    smooth. At a set CMA-ES found, its exact gradient held over less than 1e-5 along -g,
+    and the objective fell only between steps of about 0.01 and 0.05 (README, "Why Adam's
+    steps ... fail"). The gradient gives a direction; the batch tries several step sizes
+    along it for the cost of one forward evaluation. `trace` continues an earlier
+    search's trace (a hybrid's first phase); pass its last wall time and rollouts as
+    `offset_s` and `offset_rollouts`."""
+    if not steps or min(steps) <= 0 or not shrink > 1:
+        raise ValueError(f"steps {steps!r} / shrink {shrink!r}: allowed steps > 0 and "
+                         "shrink > 1")
+    lo, hi = space_box(evaluate.space)
+    x = np.array(starts, float)
+    h = np.asarray(steps, float)
+    scale = np.ones(len(x))
+    trace = trace or SearchTrace("gradient + line search")
+
+    def step(k):
+        loss, g = gradient(x)
+        loss, g = np.asarray(loss, float), np.asarray(g, float)
+        norm = np.linalg.norm(g, axis=1, keepdims=True)
+        usable = np.isfinite(norm) & (norm > 0) & np.isfinite(loss)[:, None]
+        d = np.where(usable, -g / np.where(usable, norm, 1.0), 0.0)
+        cand = np.clip(x[:, None, :] + (h[None, :, None] * scale[:, None, None])
+                       * d[:, None, :], lo, hi)
+        cl = evaluate(cand.reshape(-1, x.shape[1]))["loss"].reshape(len(x), len(h))
+        best = np.argmin(cl, axis=1)
+        best_loss = cl[np.arange(len(x)), best]
+        better = best_loss < np.where(np.isfinite(loss), loss, np.inf)
+        here = x.copy()
+        x[better] = cand[better, best[better]]
+        scale[~better] /= shrink
+        n = len(x) * evaluate.n_ics * (1 + len(h))
+        return (n, np.concatenate([loss, cl.ravel()]),
+                np.concatenate([here, cand.reshape(-1, x.shape[1])]))
 
     return run_to_budget(step, budget_s, trace, **kw)
 
