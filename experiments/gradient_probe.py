@@ -14,6 +14,9 @@ Written: the gradient, the directional derivative -|g|, and for each h the objec
 the finite-difference slope (L(h) - L(0)) / h. Where the slopes at small h agree with -|g|
 and the objective falls, a gradient step of that size pays; where the objective rises at
 every h the benchmark's Adam steps cannot improve on the set, whatever the budget.
+--descend N then takes N steps of `diffcapture.line_search_descent` from the set (the
+step sizes of --descend-steps tried along the gradient in one batch) and writes their
+trace.
 """
 
 from __future__ import annotations
@@ -40,6 +43,10 @@ def _args(argv=None):
     ap.add_argument("--gradient-from", default=None,
                     help="an earlier probe's JSON of the same set: reuse its gradient "
                          "(and skip computing it) to probe more steps")
+    ap.add_argument("--descend", type=int, default=0,
+                    help="then N steps of `line_search_descent` from the set")
+    ap.add_argument("--descend-steps", default="0.01,0.03,0.1",
+                    help="the line search's step sizes (log-gain units)")
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--out", default="runs/gradient_probe.json")
     args = ap.parse_args(argv)
@@ -49,6 +56,13 @@ def _args(argv=None):
         ap.exit(2, f"--steps: {args.steps!r} is not a comma-separated list of numbers\n")
     if not args.step_values or min(args.step_values) <= 0:
         ap.exit(2, f"--steps: {args.steps!r} is out of range: allowed numbers > 0\n")
+    try:
+        args.descend_values = tuple(float(x) for x in args.descend_steps.split(",") if x)
+    except ValueError:
+        args.descend_values = ()
+    if args.descend < 0 or not args.descend_values or min(args.descend_values) <= 0:
+        ap.exit(2, f"--descend {args.descend!r} / --descend-steps {args.descend_steps!r}: "
+                   "allowed an integer >= 0 and comma-separated numbers > 0\n")
     return args
 
 
@@ -59,8 +73,8 @@ def main(argv=None) -> dict:
     import jax
 
     from diffcapture import (PopulationEvaluator, Scenario, SEARCH_SPACES, TuneOptions,
-                             Tuner, build_model, gains_of, objective_states,
-                             run_environment, search_space)
+                             Tuner, build_model, gains_of, line_search_descent,
+                             objective_states, run_environment, search_space)
 
     run = json.loads(Path(args.result).read_text())
     entries = [e for e in run["methods"] if e["method"] == args.method
@@ -83,6 +97,13 @@ def main(argv=None) -> dict:
     x0 = np.asarray(entry["best_params"], float)
     ev = PopulationEvaluator(scenario, space, options, ics, alpha=alpha)
 
+    tuner = Tuner(build_model(scenario), options, alpha=alpha)
+
+    def gradient(flat):
+        m = tuner.evaluate(gains_of(space, flat, ev.fixed), ics)
+        return (np.asarray(m["loss"], float),
+                np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float))
+
     t0 = time.perf_counter()
     if args.gradient_from:
         earlier = json.loads(Path(args.gradient_from).read_text())
@@ -92,10 +113,8 @@ def main(argv=None) -> dict:
             raise SystemExit(f"--gradient-from: {args.gradient_from} probed another set")
         g, loss0_tuner = np.asarray(earlier["gradient"]), earlier["loss_at_set"]["tuner"]
     else:
-        tuner = Tuner(build_model(scenario), options, alpha=alpha)
-        m = tuner.evaluate(gains_of(space, x0[None], ev.fixed), ics)
-        g = np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float)[0]
-        loss0_tuner = float(np.asarray(m["loss"])[0])
+        losses, grads = gradient(x0[None])
+        g, loss0_tuner = grads[0], float(losses[0])
     grad_s = time.perf_counter() - t0
     norm = float(np.linalg.norm(g))
     direction = -g / norm
@@ -119,11 +138,20 @@ def main(argv=None) -> dict:
            "gradient_from": (Path(args.gradient_from).name if args.gradient_from
                              else None),
            "wall_s": {"gradient_with_compile": grad_s, "probe_with_compile": probe_s}}
+    if args.descend:
+        t0 = time.perf_counter()
+        tr = line_search_descent(ev, gradient, x0[None], float("inf"),
+                                 steps=args.descend_values, max_steps=args.descend)
+        out["descent"] = {"steps": list(args.descend_values), "best": tr.best,
+                          "wall_s": tr.wall_s, "rollouts": tr.rollouts,
+                          "best_params": tr.best_params.tolist(),
+                          "wall_s_with_compile": time.perf_counter() - t0}
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))
     print(json.dumps({k: out[k] for k in ("gradient_norm", "loss_at_set", "steps",
-                                          "loss_at_steps", "fd_slopes")}))
+                                          "loss_at_steps", "fd_slopes") + (
+                                              ("descent",) if args.descend else ())}))
     return out
 
 

@@ -94,6 +94,20 @@ def test_run_to_budget_stops_before_passing_the_budget(budget, expected_steps):
     assert tr.best_params[0] == (2.0 if expected_steps >= 3 else 0.0)
 
 
+@pytest.mark.parametrize("max_steps, expected_steps", [(2, 2), (1, 1), (10, 6)])
+def test_run_to_budget_stops_at_max_steps(max_steps, expected_steps):
+    """An unlimited budget with a step count: exactly that many steps (6 when the
+    budget, 6.5 s of 1 s steps, ends first)."""
+    clock = FakeClock()
+
+    def step(k):
+        clock.t += 1.0
+        return 1, np.array([float(-k)]), np.array([[float(k)]])
+
+    tr = run_to_budget(step, 6.5, SearchTrace("test"), clock=clock, max_steps=max_steps)
+    assert len(tr.wall_s) == expected_steps
+
+
 @pytest.fixture(scope="module")
 def evaluator(scenario):
     ics = ic_samples(2, seed=0, dtype=np.float64)

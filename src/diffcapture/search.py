@@ -213,11 +213,13 @@ class SearchTrace:
 def run_to_budget(step: Callable[[int], tuple[int, np.ndarray, np.ndarray]],
                   budget_s: float, trace: SearchTrace, *,
                   clock: Callable[[], float] = time.perf_counter,
-                  offset_s: float = 0.0, offset_rollouts: int = 0) -> SearchTrace:
+                  offset_s: float = 0.0, offset_rollouts: int = 0,
+                  max_steps: int | None = None) -> SearchTrace:
     """Calls step(k) -> (rollouts, losses, params) until the budget: no step starts that
-    the last step's time says would end past `budget_s` (the first always runs)."""
+    the last step's time says would end past `budget_s` (the first always runs), and no
+    more than `max_steps` steps if given."""
     elapsed, rollouts, last, k = offset_s, offset_rollouts, 0.0, 0
-    while k == 0 or elapsed + last <= budget_s:
+    while k == 0 or (elapsed + last <= budget_s and (max_steps is None or k < max_steps)):
         t0 = clock()
         n, losses, params = step(k)
         last = clock() - t0
