@@ -50,19 +50,21 @@ def _args(argv=None):
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--out", default="runs/gradient_probe.json")
     args = ap.parse_args(argv)
-    try:
-        args.step_values = [float(x) for x in args.steps.split(",") if x]
-    except ValueError:
-        ap.exit(2, f"--steps: {args.steps!r} is not a comma-separated list of numbers\n")
-    if not args.step_values or min(args.step_values) <= 0:
-        ap.exit(2, f"--steps: {args.steps!r} is out of range: allowed numbers > 0\n")
-    try:
-        args.descend_values = tuple(float(x) for x in args.descend_steps.split(",") if x)
-    except ValueError:
-        args.descend_values = ()
-    if args.descend < 0 or not args.descend_values or min(args.descend_values) <= 0:
-        ap.exit(2, f"--descend {args.descend!r} / --descend-steps {args.descend_steps!r}: "
-                   "allowed an integer >= 0 and comma-separated numbers > 0\n")
+
+    def step_sizes(flag: str, text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(x) for x in text.split(",") if x)
+        except ValueError:
+            values = ()
+        if not values or min(values) <= 0:
+            ap.exit(2, f"{flag}: {text!r} is out of range: allowed comma-separated "
+                       "numbers > 0\n")
+        return values
+
+    args.step_values = step_sizes("--steps", args.steps)
+    args.descend_values = step_sizes("--descend-steps", args.descend_steps)
+    if args.descend < 0:
+        ap.exit(2, f"--descend: {args.descend!r} is out of range: allowed an integer >= 0\n")
     return args
 
 

@@ -308,6 +308,20 @@ def test_benchmark_gradient_with_a_line_search(tmp_path):
     with pytest.raises(SystemExit):
         robust_tuning.main(["--line-search", "0.1,-1"])
 
+    # experiments/gradient_probe.py on that run's best set: the Tuner and the evaluator
+    # score the set alike, and a descent step never ends above where it started
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+    import gradient_probe
+
+    out = gradient_probe.main([str(next(tmp_path.glob("robust_tuning-*.json"))),
+                               "--method", "gradient", "--duration", str(TINY),
+                               "--steps", "0.001", "--descend", "1",
+                               "--out", str(tmp_path / "probe.json")])
+    at = out["loss_at_set"]
+    np.testing.assert_allclose(at["tuner"], at["evaluator"], rtol=1e-9)
+    assert len(out["gradient"]) == 6 and out["gradient_norm"] > 0
+    assert out["descent"]["best"][0] <= at["evaluator"] * (1 + 1e-9)
+
 
 def test_deterministic_flag_is_added_before_jax_starts_and_refused_after(monkeypatch):
     """--deterministic puts XLA's deterministic-ops flag into XLA_FLAGS (once) while the
