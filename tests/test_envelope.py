@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import jax
 import mujoco
@@ -115,3 +116,27 @@ def test_batch_bound_follows_each_elements_physics(scenario):
         ref = ImpulseBound.of(scenario_with_physics(scenario, element))
         assert got[i] == ref.feasible(float(ics.vx[i]), 0.0, float(ics.rate[i]))
     assert got.tolist() == [True, False, True, False]
+
+
+def test_drift_check_integrates_the_push_along_the_turning_face():
+    """experiments/drift_check.py on a constructed log: a constant push F for T seconds
+    while the target's face has turned by a constant theta gives dv = F T (cos, sin) / m;
+    the rectangle rule is exact for constant signals, so the match is to rounding."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+    import drift_check
+
+    n, dt, force, theta, mass = 101, 0.1, 3.0, math.radians(7.0), 2721.0
+    ts = np.arange(n) * dt
+    qpos = np.zeros((n, 14))
+    qpos[:, -1] = theta
+    qvel0, qvel1 = np.zeros(14), np.zeros(14)
+    qvel1[-3:-1] = force * n * dt * np.array([math.cos(theta), math.sin(theta)]) / mass
+    log = {"signal_time": ts, "time": ts, "qpos": qpos, "qvel_initial": qvel0,
+           "qvel_final": qvel1, "contact_force_arm1": np.full(n, force / 2),
+           "contact_force_arm2": np.full(n, force / 2)}
+    out = drift_check.face_normal_impulse(log, mass)
+    np.testing.assert_allclose(out["predicted_dv_cm_s"], out["actual_dv_cm_s"],
+                               rtol=1e-12)
+    assert out["predicted_dv_cm_s"][1] > 0 and abs(out["largest_rotation_deg"] - 7) < 1e-12
