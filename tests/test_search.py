@@ -124,21 +124,26 @@ def test_evaluator_scores_every_set_on_every_state(evaluator):
     assert evaluator.rollouts == 6
 
 
-def test_evaluator_scores_what_the_tuner_differentiates(scenario, bundle, evaluator):
+def test_evaluator_scores_what_the_tuner_differentiates(scenario, bundle):
     """The forward evaluator and the Tuner score one objective: for a run shorter than
     the hold time neither judges the hold, so the two agree on the same sets and states.
+    0.1 s: long enough for the plates to touch (at 0.02 s the gains do not matter yet).
     Tolerance: two separately compiled float64 programs (a batched scan against the
-    tuner's checkpointed one) of 10 steps, summing in different orders; 1e-9 of the loss
-    leaves room for the contact dynamics to amplify that rounding."""
+    tuner's checkpointed one) of 50 steps, summing in different orders; measured apart
+    by about 4e-12 of the loss, 1e-9 leaves room for the contact dynamics to amplify
+    that rounding differently elsewhere."""
     from diffcapture import Tuner, gains_of
 
-    params = random_params(evaluator.space, 2, seed=5)
-    ours = evaluator(params)
-    options = dataclasses.replace(evaluator.options, per_arm=False, tune_base_pd=True,
+    ics = ic_samples(2, seed=0, dtype=np.float64)
+    ev = PopulationEvaluator(scenario, search_space("impedance+pd", 2),
+                             TuneOptions(duration=0.1), ics, alpha=0.5)
+    params = random_params(ev.space, 2, seed=5)
+    ours = ev(params)
+    assert abs(ours["loss"][0] / ours["loss"][1] - 1) > 0.1  # the gains matter here
+    options = dataclasses.replace(ev.options, per_arm=False, tune_base_pd=True,
                                   gradient="forward")
-    tuner = Tuner(bundle, options, alpha=evaluator.alpha)
-    theirs = tuner.evaluate(gains_of(evaluator.space, params, evaluator.fixed),
-                            evaluator.ics)
+    tuner = Tuner(bundle, options, alpha=ev.alpha)
+    theirs = tuner.evaluate(gains_of(ev.space, params, ev.fixed), ev.ics)
     np.testing.assert_allclose(ours["loss"], np.asarray(theirs["loss"]), rtol=1e-9)
 
 
