@@ -141,9 +141,7 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
     """The Tuner's run from flat starts (S, P), as a SearchTrace continuing `offset`:
     Adam, or with `line_search` steepest descent along the Tuner's gradient with those
     step sizes tried in one batch (`diffcapture.line_search_descent`)."""
-    import jax
-
-    from diffcapture import SearchTrace, gains_of, line_search_descent
+    from diffcapture import SearchTrace, gains_of, line_search_descent, tuner_gradient
 
     trace = SearchTrace(method)
     t0, r0 = 0.0, 0
@@ -153,12 +151,8 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
         trace.best_params, trace.compile_s = offset.best_params, offset.compile_s
         t0, r0 = offset.wall_s[-1], offset.rollouts[-1]
     if line_search:
-        def gradient(flat):
-            m = tuner.evaluate(gains_of(ev.space, flat, ev.fixed), ics)
-            return (np.asarray(m["loss"], float),
-                    np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float))
-
-        return line_search_descent(ev, gradient, params, budget_s, steps=line_search,
+        return line_search_descent(ev, tuner_gradient(tuner, ev, ics), params, budget_s,
+                                   steps=line_search,
                                    trace=trace, offset_s=t0, offset_rollouts=r0)
     res = tuner.run(gains_of(ev.space, params, ev.fixed), ics, budget_s=budget_s - t0)
     h = res.history
@@ -175,21 +169,18 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
 def truncation_check(bundle, options, ev, params, ics, alpha, t_d):
     """Cosine of the truncated and the full forward-mode gradient at each start, and the
     objective after a step of 0.05 (log-gain) along each normalised negative gradient."""
-    import jax
-
-    from diffcapture import Tuner, gains_of
+    from diffcapture import Tuner, tuner_gradient
 
     out = {"differentiated_s": t_d}
-    gains = gains_of(ev.space, params, ev.fixed)
     grads, secs = {}, {}
     for name, td in (("full", None), ("truncated", t_d)):
-        tuner = Tuner(bundle, options, alpha=alpha, differentiated_s=td)
-        tuner.evaluate(gains, ics)  # compiles
+        gradient = tuner_gradient(Tuner(bundle, options, alpha=alpha, differentiated_s=td),
+                                  ev, ics)
+        gradient(params)  # compiles
         t0 = time.perf_counter()
-        m = tuner.evaluate(gains, ics)
+        loss, grads[name] = gradient(params)
         secs[name] = time.perf_counter() - t0
-        grads[name] = tuner.space.flatten(jax.device_get(m["grads"]))
-        out["loss"] = np.asarray(m["loss"]).tolist()
+        out["loss"] = loss.tolist()
     g, gt = grads["full"], grads["truncated"]
     cos = (g * gt).sum(1) / (np.linalg.norm(g, axis=1) * np.linalg.norm(gt, axis=1))
     out["cosine"] = cos.tolist()

@@ -72,11 +72,9 @@ def main(argv=None) -> dict:
     args = _args(argv)
     if args.float64:
         os.environ["JAX_ENABLE_X64"] = "1"
-    import jax
-
     from diffcapture import (PopulationEvaluator, Scenario, SEARCH_SPACES, TuneOptions,
-                             Tuner, build_model, gains_of, line_search_descent,
-                             objective_states, run_environment, search_space)
+                             Tuner, build_model, line_search_descent, objective_states,
+                             run_environment, search_space, tuner_gradient)
 
     run = json.loads(Path(args.result).read_text())
     entries = [e for e in run["methods"] if e["method"] == args.method
@@ -99,12 +97,7 @@ def main(argv=None) -> dict:
     x0 = np.asarray(entry["best_params"], float)
     ev = PopulationEvaluator(scenario, space, options, ics, alpha=alpha)
 
-    tuner = Tuner(build_model(scenario), options, alpha=alpha)
-
-    def gradient(flat):
-        m = tuner.evaluate(gains_of(space, flat, ev.fixed), ics)
-        return (np.asarray(m["loss"], float),
-                np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float))
+    gradient = tuner_gradient(Tuner(build_model(scenario), options, alpha=alpha), ev, ics)
 
     t0 = time.perf_counter()
     if args.gradient_from:

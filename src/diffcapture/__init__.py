@@ -68,6 +68,7 @@ _PUBLIC = {
     "cma_generation": "search", "table3_pass_counts": "search",
     "cells_objective": "search", "AGGREGATES": "search",
     "objective_states": "search", "line_search_descent": "search",
+    "tuner_gradient": "search",
     "plot_search_traces": "plots.search",
     "step_stages": "stages", "profile_state": "stages",
     "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",

@@ -308,6 +308,19 @@ def cma_es(evaluate: PopulationEvaluator, budget_s: float, population: int,
     return run_to_budget(step, budget_s, trace, **kw)
 
 
+def tuner_gradient(tuner, evaluate: PopulationEvaluator, ics: TargetInitialState
+                   ) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """The Tuner's objective and gradient on flat log gains (S, P) of `evaluate`'s space:
+    flat -> (loss (S,), grad (S, P)), the gradient flattened in `space.names` order, for
+    `line_search_descent` and for comparing gradients on the host."""
+    def gradient(flat):
+        m = tuner.evaluate(gains_of(evaluate.space, flat, evaluate.fixed), ics)
+        return (np.asarray(m["loss"], float),
+                np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float))
+
+    return gradient
+
+
 def line_search_descent(evaluate: PopulationEvaluator,
                         gradient: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
                         starts: np.ndarray, budget_s: float,
