@@ -13,7 +13,13 @@ tuner's Section 4.1
 penalties, actuator limits on, smooth saturation (`diffcapture.PopulationEvaluator`, the
 `Tuner`'s objective with `alpha`). Search spaces (--spaces): "impedance" (six gains shared
 by the arms), "impedance+pd" (and the four base PD gains) and "per-arm+pd" (six gains per
-arm and the base PD gains), all in log-gain coordinates inside `diffcapture.space_box`.
+arm and the base PD gains), all in log-gain coordinates inside `diffcapture.space_box`
+(--box NAME=LOW:HIGH replaces one gain's range: a tuned set at a bound of the default box
+says the box may be what stops the search).
+
+--start-from GAINS_FILE warm-starts every method from a set one has (a per-arm file for
+per-arm+pd): CMA-ES is centred there with step --sigma (box units), random search's first
+draw holds it, and it is the gradient's first start.
 
 --aggregate cells ranks a set by the number of those states it passes first and by the
 CVaR only among sets that pass as many (`diffcapture.cells_objective`): the objective of
@@ -56,6 +62,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import functools
 import json
 import os
 import time
@@ -107,6 +114,15 @@ def _args(argv=None):
                     help="XLA's deterministic GPU ops: a seed gives the same search on a "
                          "GPU, at several times the evaluation time "
                          "(benchmarks/determinism.py)")
+    ap.add_argument("--box", action="append", default=[], metavar="NAME=LOW:HIGH",
+                    help="replace one gain's search range (SI, a name of "
+                         "diffcapture.GAIN_BOX, e.g. k_R=1.25:30000); repeatable")
+    ap.add_argument("--start-from", default=None, metavar="GAINS_FILE",
+                    help="warm start from a gains file (per-arm files for per-arm+pd): "
+                         "CMA-ES (and the hybrid's CMA-ES phase) centred there, random "
+                         "search's first draw and the gradient's first start are it")
+    ap.add_argument("--sigma", type=float, default=0.25,
+                    help="CMA-ES's initial step in box units ([0, 1] per gain)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default="benchmarks/results")
@@ -125,6 +141,9 @@ def _args(argv=None):
               ("--starts", args.starts >= 1, "an integer >= 1"),
               ("--mc-samples", args.mc_samples >= 0, "an integer >= 0"),
               ("--hybrid-fraction", 0 < args.hybrid_fraction < 1, "0 < f < 1"),
+              ("--sigma", 0 < args.sigma < 1e3, "a number > 0 (box units)"),
+              ("--start-from", args.start_from is None or Path(args.start_from).is_file(),
+               "an existing gains file"),
               ("--ics", args.ics in ("table3", "table3-feasible")
                or (args.ics.startswith("samples:") and args.ics[8:].isdigit()
                    and int(args.ics[8:]) > 0),
@@ -137,10 +156,10 @@ def _args(argv=None):
 
 
 def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: str,
-                   offset=None, line_search: tuple[float, ...] | None = None):
+                   offset=None, line_search: tuple[float, ...] | None = None, box=None):
     """The Tuner's run from flat starts (S, P), as a SearchTrace continuing `offset`:
     Adam, or with `line_search` steepest descent along the Tuner's gradient with those
-    step sizes tried in one batch (`diffcapture.line_search_descent`)."""
+    step sizes tried in one batch inside `box` (`diffcapture.line_search_descent`)."""
     from diffcapture import SearchTrace, gains_of, line_search_descent, tuner_gradient
 
     trace = SearchTrace(method)
@@ -152,7 +171,7 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
         t0, r0 = offset.wall_s[-1], offset.rollouts[-1]
     if line_search:
         return line_search_descent(ev, tuner_gradient(tuner, ev, ics), params, budget_s,
-                                   steps=line_search,
+                                   steps=line_search, box=box,
                                    trace=trace, offset_s=t0, offset_rollouts=r0)
     res = tuner.run(gains_of(ev.space, params, ev.fixed), ics, budget_s=budget_s - t0)
     h = res.history
@@ -248,7 +267,8 @@ def main(argv=None) -> dict:
     import jax
 
     from diffcapture import (PopulationEvaluator, Scenario, TuneOptions, Tuner,
-                             build_model, cma_es, gains_of, gains_row,
+                             ScenarioError, build_model, cma_es, gain_box, gains_of,
+                             gains_row, load_gains, parse_box, start_params,
                              make_gains, random_params, random_search, search_space,
                              SEARCH_SPACES, layout_feasible, table3_layout,
                              table3_pass_counts, gains_toml_text, tables_from_gains,
@@ -280,6 +300,12 @@ def main(argv=None) -> dict:
     scenario = Scenario()
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
     bundle = build_model(scenario)
+    try:
+        box = gain_box(parse_box(args.box))
+        start_gains = (None if args.start_from is None
+                       else load_gains(args.start_from, scenario))
+    except ScenarioError as e:
+        raise SystemExit(str(e)) from None
     dev = jax.devices()[0]
     ics = objective_states(args.ics, scenario)
     n_ics = int(ics.vx.shape[0])
@@ -296,9 +322,17 @@ def main(argv=None) -> dict:
         # Compile the forward rollout of a population x ICs batch and the host-side
         # scoring: one untimed evaluation, counted as compilation.
         t0 = time.perf_counter()
-        ev(random_params(space, args.population, args.seed + 999))
+        ev(random_params(space, args.population, args.seed + 999, box))
         forward_compile_s = time.perf_counter() - t0
-        starts = random_params(space, args.starts, args.seed + 1000)
+        starts = random_params(space, args.starts, args.seed + 1000, box)
+        start = None
+        if start_gains is not None:
+            try:
+                start = start_params(space, start_gains, box)
+            except ScenarioError as e:
+                raise SystemExit(f"--start-from {args.start_from} in {space_name}: {e}")
+            starts[0] = start
+        warm = dict(box=box, start=start)
         tuner, grad_iter_s = None, None
         if {"gradient", "hybrid"} & set(methods):
             tuner = Tuner(bundle, options, alpha=args.alpha,
@@ -311,19 +345,22 @@ def main(argv=None) -> dict:
         for method in methods:
             print(f"{space_name}: {method}, budget {args.budget_s} s", flush=True)
             if method == "random search":
-                tr = random_search(ev, args.budget_s, args.population, seed=args.seed)
+                tr = random_search(ev, args.budget_s, args.population, seed=args.seed,
+                                   **warm)
             elif method == "CMA-ES":
-                tr = cma_es(ev, args.budget_s, args.population, seed=args.seed)
+                tr = cma_es(ev, args.budget_s, args.population, seed=args.seed,
+                            sigma=args.sigma, **warm)
             elif method == "gradient":
                 tr = gradient_trace(tuner, ev, starts, ics, args.budget_s, method,
-                                    line_search=args.line_search_steps)
+                                    line_search=args.line_search_steps, box=box)
                 grad_iter_s = tr.wall_s[0]
             else:
                 # The same seed as the first phase's own run: the hybrid follows it
                 # until the gradient takes over.
-                front = cma_es if args.hybrid_from == "CMA-ES" else random_search
+                front = (functools.partial(cma_es, sigma=args.sigma)
+                         if args.hybrid_from == "CMA-ES" else random_search)
                 pre = front(ev, args.hybrid_fraction * args.budget_s, args.population,
-                            seed=args.seed, keep_top=args.starts)
+                            seed=args.seed, keep_top=args.starts, **warm)
                 best = np.stack([p for _, p in pre.top])
                 if len(best) < args.starts:  # fewer draws than starts: pad with random sets
                     best = np.concatenate([best, starts[len(best):]])
@@ -331,7 +368,8 @@ def main(argv=None) -> dict:
                 left = args.budget_s - pre.wall_s[-1]
                 if grad_iter_s is None or grad_iter_s <= left:
                     tr = gradient_trace(tuner, ev, best, ics, args.budget_s, method,
-                                        offset=pre, line_search=args.line_search_steps)
+                                        offset=pre, line_search=args.line_search_steps,
+                                        box=box)
                 else:
                     tr = pre
                     print(f"  hybrid: {left:.1f} s left, less than one gradient iteration "
@@ -415,6 +453,9 @@ def main(argv=None) -> dict:
                     # Cells that one-sided contact could capture at all, any gains.
                     "impulse_bound_feasible_count": int(layout_feasible(scenario).sum())},
         "montecarlo": montecarlo,
+        # The search box every method drew or clipped in, and the warm start if any.
+        "search_box": {k: list(v) for k, v in box.items()},
+        "start_from": args.start_from,
         "budget_s": args.budget_s, "methods": entries, "truncation_check": checks,
         "args": vars(args)}
     out.mkdir(parents=True, exist_ok=True)

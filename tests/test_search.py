@@ -476,3 +476,105 @@ def test_line_search_descent_stays_and_shrinks_when_no_step_lowers():
     assert trace.best == [loss0, loss0]
     np.testing.assert_allclose([np.linalg.norm(a[0] - x0[0]) for a in ev.asked],
                                [0.5, 0.5 / 3.0], rtol=1e-12)
+
+
+def test_gain_box_overrides_one_range_and_refuses_bad_ones():
+    from diffcapture.search import GAIN_BOX, gain_box, parse_box
+
+    box = gain_box(parse_box(["k_R=1.25:30000", " m_T = 1:400"]))
+    assert box["k_R"] == (1.25, 30000.0) and box["m_T"] == (1.0, 400.0)
+    assert all(box[k] == v for k, v in GAIN_BOX.items() if k not in ("k_R", "m_T"))
+    space = search_space("per-arm+pd", 2)
+    lo, hi = space_box(space, box)
+    lo0, hi0 = space_box(space)
+    changed = [n for j, n in enumerate(space.names) if (lo[j], hi[j]) != (lo0[j], hi0[j])]
+    assert changed == ["m_T_arm1", "k_R_arm1", "m_T_arm2", "k_R_arm2"]
+    assert abs(hi[space.names.index("k_R_arm2")] - np.log(30000.0)) <= EXACT * 11
+    for bad, match in (("k_X=1:2", "k_X"), ("k_R=2:1", "k_R"), ("k_R=0:1", "k_R"),
+                       ("k_R=1-2", "NAME=LOW:HIGH"), ("k_R=a:b", "NAME=LOW:HIGH"),
+                       ("k_R=1:inf", "k_R")):
+        with pytest.raises(ScenarioError, match=match):
+            parse_box([bad])
+
+
+def test_start_params_round_trips_a_gains_file_and_refuses_what_a_box_would_move(
+        scenario, tmp_path):
+    from diffcapture.gains_io import gains_toml_text, load_gains
+    from diffcapture.search import gain_box, gains_of, start_params
+
+    space = search_space("per-arm+pd", 2)
+    flat = random_params(space, 1, seed=11)[0]
+    gains = jax.tree_util.tree_map(lambda x: np.asarray(x)[0],
+                                   gains_of(space, flat[None], make_gains(scenario)))
+    from diffcapture.gains_io import tables_from_gains
+    path = tmp_path / "set.toml"
+    path.write_text(gains_toml_text(tables_from_gains(gains)))
+    back = start_params(space, load_gains(path, scenario))
+    # exp then log, written with repr: a few ulp of log-gains of order 10
+    np.testing.assert_allclose(back, flat, rtol=0, atol=EXACT * 10)
+    # a set beyond a gain's bound: named, with the way out (the default box ends at 3000)
+    high = dataclasses.replace(gains, impedance=dataclasses.replace(
+        gains.impedance, k_R=np.array([5000.0, 10.0])))
+    with pytest.raises(ScenarioError, match=r"k_R_arm1 = 5000 .*--box k_R="):
+        start_params(space, high)
+    inside = start_params(space, high, gain_box({"k_R": (1.0, 1e4)}))
+    assert abs(inside[space.names.index("k_R_arm1")] - np.log(5000.0)) <= EXACT * 10
+    # arms that differ cannot start a shared space
+    with pytest.raises(ScenarioError, match="differ between the arms"):
+        start_params(search_space("impedance", 2), high)
+
+
+def test_random_search_from_a_start_evaluates_it_first():
+    from diffcapture.search import random_search
+
+    ev = _Quadratic()
+    lo, hi = space_box(ev.space)
+    start = lo + 0.37 * (hi - lo)
+    trace = random_search(ev, 1.5, population=4, seed=2, start=start,
+                          clock=_ticking_clock())
+    np.testing.assert_array_equal(ev.asked[0][0], start)
+    np.testing.assert_array_equal(ev.asked[0][1:], random_params(ev.space, 4, 2)[1:])
+    assert trace.best[0] <= float(((start - ev.centre) ** 2).sum())
+
+
+@pytest.mark.skipif(not __import__("importlib").util.find_spec("evosax"),
+                    reason="CMA-ES needs the optional evosax")
+def test_cma_es_warm_start_centres_the_first_generation_on_the_start():
+    """The distribution starts at the given set: its mean is the start (to float32 in box
+    units), and a small sigma keeps every first-generation candidate near it."""
+    from diffcapture.search import CMAES
+
+    space = search_space("impedance+pd", 2)
+    lo, hi = space_box(space)
+    start = lo + np.linspace(0.1, 0.9, lo.size) * (hi - lo)
+    opt = CMAES(space, population=16, seed=0, sigma=1e-3, start=start)
+    box_units = 4 * np.finfo(np.float32).eps * (hi - lo)
+    assert np.all(np.abs(opt.mean - start) <= box_units + EXACT)
+    cand = opt.ask()
+    # 1e-3 box units a step, 10 gains: far beyond 10 sigma is (hi - lo) * 0.02
+    assert np.all(np.abs(cand - start) <= 0.02 * (hi - lo))
+    with pytest.raises(ScenarioError, match="sigma"):
+        CMAES(space, population=4, sigma=0.0)
+
+
+def test_benchmark_warm_start_and_box_in_the_json(scenario, tmp_path):
+    import robust_tuning
+    from diffcapture.gains_io import gains_toml_text, tables_from_gains
+
+    gains = jax.device_get(make_gains(scenario))
+    path = tmp_path / "start.toml"
+    path.write_text(gains_toml_text(tables_from_gains(gains)))
+    result = robust_tuning.main([
+        "--spaces", "impedance+pd", "--methods", "random search",
+        "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
+        "--population", "3", "--ics", "samples:1", "--mc-samples", "0",
+        "--start-from", str(path), "--box", "kp_T=0.5:300", "--out", str(tmp_path)])
+    assert result["start_from"] == str(path)
+    assert result["search_box"]["kp_T"] == [0.5, 300.0]
+    (m,) = result["methods"]
+    # random search's first draw is the start (the defaults), whose objective is finite
+    assert np.isfinite(m["best_objective"])
+    with pytest.raises(SystemExit, match="box"):
+        robust_tuning.main(["--box", "kp_T=3:1", "--mc-samples", "0"])
+    with pytest.raises(SystemExit):
+        robust_tuning.main(["--start-from", str(tmp_path / "missing.toml")])

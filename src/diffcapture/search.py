@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +27,7 @@ from diffcapture.batch import run_batch
 from diffcapture.conditions import TargetInitialState, target_states
 from diffcapture.control import BASE_PD_FIELDS, IMPEDANCE_FIELDS, Gains, make_gains
 from diffcapture.cost import cost_eq15
+from diffcapture.errors import ScenarioError
 from diffcapture.evaluation import evaluate
 from diffcapture.objective import GainSpace, cvar, judged_margins, requirement_penalty
 from diffcapture.scenario import Scenario
@@ -51,18 +52,82 @@ def search_space(name: str, n_arms: int) -> GainSpace:
     return GainSpace(n_arms, per_arm=per_arm, tune_base_pd=pd)
 
 
-def space_box(space: GainSpace) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high), each (P,), of the flat log-gain coordinates, in `space.names` order."""
+def gain_box(overrides: Mapping[str, tuple[float, float]] | None = None
+             ) -> dict[str, tuple[float, float]]:
+    """GAIN_BOX with some gains' ranges replaced, `{name: (low, high)}` (SI, the names of
+    GAIN_BOX). A tuned set at a bound of the default box (the 13-cell per-arm set has arm
+    1's k_R at 2983 of 3000) says the box, not the search, may be what stops it.
+
+    Raises ScenarioError naming a gain that GAIN_BOX does not have, or a range that is not
+    0 < low < high, finite."""
+    box = dict(GAIN_BOX)
+    for name, bounds in (overrides or {}).items():
+        if name not in GAIN_BOX:
+            raise ScenarioError(f"search box: {name!r} is not a gain; allowed "
+                                f"{', '.join(GAIN_BOX)}")
+        lo, hi = (float(v) for v in bounds)
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+            raise ScenarioError(f"search box: {name} = {lo!r}:{hi!r} is out of range: "
+                                "allowed finite 0 < low < high")
+        box[name] = (lo, hi)
+    return box
+
+
+def parse_box(texts: Sequence[str]) -> dict[str, tuple[float, float]]:
+    """`NAME=LOW:HIGH` strings (the benchmark's --box) as `gain_box` overrides.
+
+    Raises ScenarioError naming the text that is not of that form."""
+    out = {}
+    for text in texts:
+        name, _, rng = text.partition("=")
+        lo, sep, hi = rng.partition(":")
+        try:
+            if not sep:
+                raise ValueError
+            out[name.strip()] = (float(lo), float(hi))
+        except ValueError:
+            raise ScenarioError(f"search box: {text!r} is not NAME=LOW:HIGH "
+                                "(e.g. k_R=1.25:30000)") from None
+    gain_box(out)  # validates names and ranges
+    return out
+
+
+def space_box(space: GainSpace, box: Mapping[str, tuple[float, float]] | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high), each (P,), of the flat log-gain coordinates, in `space.names` order,
+    of `box` (a `gain_box`; default GAIN_BOX)."""
+    box = GAIN_BOX if box is None else box
     names = [n.split("_arm")[0] for n in space.names]
-    lo = np.log([GAIN_BOX[n][0] for n in names])
-    hi = np.log([GAIN_BOX[n][1] for n in names])
+    lo = np.log([box[n][0] for n in names])
+    hi = np.log([box[n][1] for n in names])
     return lo, hi
 
 
-def random_params(space: GainSpace, n: int, seed: int) -> np.ndarray:
+def random_params(space: GainSpace, n: int, seed: int,
+                  box: Mapping[str, tuple[float, float]] | None = None) -> np.ndarray:
     """(n, P) flat log gains, uniform in `space_box` (log-uniform gains)."""
-    lo, hi = space_box(space)
+    lo, hi = space_box(space, box)
     return np.random.default_rng(seed).uniform(lo, hi, (n, lo.size))
+
+
+def start_params(space: GainSpace, gains: Gains,
+                 box: Mapping[str, tuple[float, float]] | None = None) -> np.ndarray:
+    """The flat log gains (P,) of one unbatched gain set (a gains file, for a warm start),
+    in `space.names` order.
+
+    Raises ScenarioError naming a gain outside the box (searches clip to it, so the start
+    would silently move), a gain that is not > 0, or per-arm gains given to a shared
+    space."""
+    flat = np.asarray(space.flatten(space.encode(jax.device_get(gains))), float)
+    lo, hi = space_box(space, box)
+    rel = 1e-9  # a gain written at a bound and read back may sit a rounding outside it
+    for j, name in enumerate(space.names):
+        if not lo[j] - rel <= flat[j] <= hi[j] + rel:
+            raise ScenarioError(
+                f"start gain {name} = {math.exp(flat[j]):.6g} is outside the search box "
+                f"[{math.exp(lo[j]):.6g}, {math.exp(hi[j]):.6g}]: widen it (--box "
+                f"{name.split('_arm')[0]}=LOW:HIGH) or start elsewhere")
+    return np.clip(flat, lo, hi)
 
 
 def gains_of(space: GainSpace, flat: np.ndarray, fixed: Gains) -> Gains:
@@ -231,29 +296,42 @@ def run_to_budget(step: Callable[[int], tuple[int, np.ndarray, np.ndarray]],
 
 
 def random_search(evaluate: PopulationEvaluator, budget_s: float, population: int,
-                  seed: int = 0, keep_top: int = 0, **kw) -> SearchTrace:
-    """Draws of `population` log-uniform sets, one batch each, until the budget; the
+                  seed: int = 0, keep_top: int = 0, box=None, start=None,
+                  **kw) -> SearchTrace:
+    """Draws of `population` log-uniform sets in `box` (a `gain_box`), one batch each,
+    until the budget; with `start` (flat (P,), `start_params`) the first draw's first set
+    is it, so the search is never worse than where a warm-started method begins. The
     trace keeps the `keep_top` best sets (a hybrid's starts)."""
     trace = SearchTrace("random search", keep_top=keep_top)
 
     def step(k):
-        params = random_params(evaluate.space, population, seed + k)
+        params = random_params(evaluate.space, population, seed + k, box)
+        if k == 0 and start is not None:
+            params[0] = start
         return population * evaluate.n_ics, evaluate(params)["loss"], params
 
     return run_to_budget(step, budget_s, trace, **kw)
 
 
 class CMAES:
-    """evosax's CMA-ES in a space's box scaled to [0, 1]^P, started at its centre with
-    step `sigma`; candidates are clipped to the box before evaluation. Needs the optional
-    `evosax` package. `warm_up()` compiles ask and tell (twice: the state's types settle
-    after the first tell) on made-up fitness, so that a timed search excludes it."""
+    """evosax's CMA-ES in a space's box (`box`, a `gain_box`) scaled to [0, 1]^P, started
+    at its centre, or at `start` (flat log gains (P,), `start_params`: a warm start from
+    a set one has), with step `sigma` in those box units; candidates are clipped to the
+    box before evaluation. Needs the optional `evosax` package. `warm_up()` compiles ask
+    and tell (twice: the state's types settle after the first tell) on made-up fitness,
+    so that a timed search excludes it."""
 
     def __init__(self, space: GainSpace, population: int, seed: int = 0,
-                 sigma: float = 0.25):
+                 sigma: float = 0.25, box=None, start=None):
         from evosax.algorithms import CMA_ES
 
-        self.lo, self.hi = space_box(space)
+        if not (math.isfinite(sigma) and sigma > 0):
+            raise ScenarioError(f"CMA-ES sigma = {sigma!r} is out of range: allowed a "
+                                "finite number > 0 (box units; 0.25 by default)")
+        self.lo, self.hi = space_box(space, box)
+        self.centre = (np.full(self.lo.size, 0.5) if start is None else
+                       np.clip((np.asarray(start, float) - self.lo)
+                               / (self.hi - self.lo), 0.0, 1.0))
         self.es = CMA_ES(population_size=population, solution=jnp.zeros(self.lo.size))
         self.params = self.es.default_params.replace(std_init=jnp.asarray(sigma))
         self.seed = seed
@@ -261,7 +339,8 @@ class CMAES:
 
     def reset(self):
         self.key, sub = jax.random.split(jax.random.key(self.seed))
-        self.state = self.es.init(sub, jnp.full(self.lo.size, 0.5), self.params)
+        self.state = self.es.init(sub, jnp.asarray(self.centre, jnp.result_type(float)),
+                                  self.params)
 
     def ask(self) -> np.ndarray:
         """The next generation's candidates as flat log gains (n, P)."""
@@ -290,11 +369,12 @@ class CMAES:
 
 
 def cma_es(evaluate: PopulationEvaluator, budget_s: float, population: int,
-           seed: int = 0, sigma: float = 0.25, keep_top: int = 0, **kw) -> SearchTrace:
-    """CMA-ES (`CMAES`, compiled before the clock starts), one generation = one batched
-    evaluation, until the budget; the trace keeps the `keep_top` best candidates (a
-    hybrid's starts)."""
-    opt = CMAES(evaluate.space, population, seed, sigma)
+           seed: int = 0, sigma: float = 0.25, keep_top: int = 0, box=None, start=None,
+           **kw) -> SearchTrace:
+    """CMA-ES (`CMAES` in `box`, from its centre or from `start`, compiled before the
+    clock starts), one generation = one batched evaluation, until the budget; the trace
+    keeps the `keep_top` best candidates (a hybrid's starts)."""
+    opt = CMAES(evaluate.space, population, seed, sigma, box=box, start=start)
     t0 = time.perf_counter()
     opt.warm_up()
     trace = SearchTrace("CMA-ES", compile_s=time.perf_counter() - t0, keep_top=keep_top)
@@ -325,12 +405,12 @@ def line_search_descent(evaluate: PopulationEvaluator,
                         gradient: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
                         starts: np.ndarray, budget_s: float,
                         steps: tuple[float, ...] = (0.01, 0.03, 0.1), shrink: float = 3.0,
-                        trace: SearchTrace | None = None, **kw) -> SearchTrace:
+                        trace: SearchTrace | None = None, box=None, **kw) -> SearchTrace:
     """Steepest descent with a batched line search, from flat starts (S, P), until the
     budget. Each step takes the objective and its gradient at the S points
     (`gradient(flat) -> (loss (S,), grad (S, P))`, e.g. the Tuner's forward mode), then
     evaluates x - h * scale * g / |g| for every h of `steps` (log-gain units, clipped to
-    `space_box`) at all S points in one batched forward evaluation. A point moves to its
+    `space_box` of `box`) at all S points in one batched forward evaluation. A point moves to its
     best candidate if that is lower than where it is, else its scale shrinks by
     `shrink`.
 
@@ -344,7 +424,7 @@ def line_search_descent(evaluate: PopulationEvaluator,
     if not steps or min(steps) <= 0 or not shrink > 1:
         raise ValueError(f"steps {steps!r} / shrink {shrink!r}: allowed steps > 0 and "
                          "shrink > 1")
-    lo, hi = space_box(evaluate.space)
+    lo, hi = space_box(evaluate.space, box)
     x = np.array(starts, float)
     h = np.asarray(steps, float)
     scale = np.ones(len(x))
