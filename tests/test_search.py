@@ -23,8 +23,8 @@ from diffcapture.montecarlo import wilson_interval
 from diffcapture.objective import cvar, simulate_truncated
 from diffcapture.rollout import simulate
 from diffcapture.search import (PopulationEvaluator, SearchTrace, cells_objective,
-                                objective_states,
-                                random_params, run_to_budget, search_space, space_box)
+                                objective_states, run_to_budget)
+from diffcapture.search_box import random_params, search_space, space_box
 from diffcapture.tune_options import TuneOptions
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
@@ -479,7 +479,7 @@ def test_line_search_descent_stays_and_shrinks_when_no_step_lowers():
 
 
 def test_gain_box_overrides_one_range_and_refuses_bad_ones():
-    from diffcapture.search import GAIN_BOX, gain_box, parse_box
+    from diffcapture.search_box import GAIN_BOX, gain_box, parse_box
 
     box = gain_box(parse_box(["k_R=1.25:30000", " m_T = 1:400"]))
     assert box["k_R"] == (1.25, 30000.0) and box["m_T"] == (1.0, 400.0)
@@ -500,7 +500,7 @@ def test_gain_box_overrides_one_range_and_refuses_bad_ones():
 def test_start_params_round_trips_a_gains_file_and_refuses_what_a_box_would_move(
         scenario, tmp_path):
     from diffcapture.gains_io import gains_toml_text, load_gains
-    from diffcapture.search import gain_box, gains_of, start_params
+    from diffcapture.search_box import gain_box, gains_of, start_params
 
     space = search_space("per-arm+pd", 2)
     flat = random_params(space, 1, seed=11)[0]
