@@ -140,3 +140,43 @@ def test_drift_check_integrates_the_push_along_the_turning_face():
     np.testing.assert_allclose(out["predicted_dv_cm_s"], out["actual_dv_cm_s"],
                                rtol=1e-12)
     assert out["predicted_dv_cm_s"][1] > 0 and abs(out["largest_rotation_deg"] - 7) < 1e-12
+
+
+def test_drift_sensitivity_steps_each_gain_once_and_differences_centrally(tmp_path):
+    """experiments/drift_sensitivity.py: row 1 + 2j and 2 + 2j differ from the set by +-h
+    in gain j alone; a tiny run of the script reports, for every gain of the per-arm+pd
+    space, the central difference of its own up and down rollouts."""
+    import json
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+    import drift_sensitivity
+
+    flat = np.log(np.array([2.0, 30.0, 0.5]))
+    cand = drift_sensitivity.stepped_sets(flat, 0.1)
+    assert cand.shape == (7, 3)
+    np.testing.assert_array_equal(cand[0], flat)
+    for j in range(3):
+        for row, sign in ((1 + 2 * j, 1.0), (2 + 2 * j, -1.0)):
+            delta = cand[row] - flat
+            assert np.count_nonzero(delta) == 1
+            assert abs(delta[j] - sign * 0.1) <= 8 * np.finfo(float).eps * 4
+
+    gains = tmp_path / "set.toml"
+    gains.write_text("[impedance]\nm_T = [40.0, 60.0]\n")
+    out = tmp_path / "sens.json"
+    result = drift_sensitivity.main([str(gains), "--speed", "10", "--rate", "2",
+                                     "--duration", "0.02", "--step", "0.2",
+                                     "--out", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["device"] == result["device"] and saved["rollouts"] == 33
+    rows = saved["gains_by_effect_on_drift"]
+    assert len({r["gain"] for r in rows}) == 16
+    by_name = {r["gain"]: r for r in rows}
+    assert by_name["m_T_arm1"]["value"] == pytest.approx(40.0, rel=1e-12)
+    assert by_name["m_T_arm2"]["value"] == pytest.approx(60.0, rel=1e-12)
+    for r in rows:
+        expected = (r["up"]["vy_end_cm_s"] - r["down"]["vy_end_cm_s"]) / 0.4
+        assert r["dvy_dlog_cm_s"] == pytest.approx(expected, rel=1e-12, abs=1e-15)
+    with pytest.raises(SystemExit):
+        drift_sensitivity.main([str(gains), "--speed", "10", "--rate", "2", "--step", "0"])
