@@ -85,7 +85,8 @@ def _args(argv=None):
                     help="simulated seconds of the Table 3 verdicts (default: the scenario's)")
     ap.add_argument("--ics", default="table3-feasible",
                     help='"table3-feasible" (the Table 3 cells the impulse bound allows), '
-                         '"table3" (all 30) or "samples:N"')
+                         '"table3" (all 30), "samples:N" or "cell:V0,W0" (one head-on '
+                         'state, cm/s and deg/s)')
     ap.add_argument("--alpha", type=float, default=1.0,
                     help="CVaR level over the ICs (1: the mean)")
     ap.add_argument("--aggregate", default="cvar", choices=("cvar", "cells"),
@@ -144,10 +145,7 @@ def _args(argv=None):
               ("--sigma", 0 < args.sigma < 1e3, "a number > 0 (box units)"),
               ("--start-from", args.start_from is None or Path(args.start_from).is_file(),
                "an existing gains file"),
-              ("--ics", args.ics in ("table3", "table3-feasible")
-               or (args.ics.startswith("samples:") and args.ics[8:].isdigit()
-                   and int(args.ics[8:]) > 0),
-               '"table3-feasible", "table3" or "samples:N" with N >= 1')]
+]
     for name, ok, allowed in checks:
         if not ok:
             ap.exit(2, f"{name}: {getattr(args, name[2:].replace('-', '_'))!r} is out of "
@@ -299,15 +297,16 @@ def main(argv=None) -> dict:
     # objective saturates smoothly at them and the verdicts clip at them.
     scenario = Scenario()
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
-    bundle = build_model(scenario)
+    # Arguments that need the package are checked before the model is built.
     try:
         box = gain_box(parse_box(args.box))
         start_gains = (None if args.start_from is None
                        else load_gains(args.start_from, scenario))
-    except ScenarioError as e:
-        raise SystemExit(str(e)) from None
+        ics = objective_states(args.ics, scenario)
+    except (ScenarioError, ValueError) as e:
+        raise SystemExit(f"--{e}" if str(e).startswith("ics") else str(e)) from None
+    bundle = build_model(scenario)
     dev = jax.devices()[0]
-    ics = objective_states(args.ics, scenario)
     n_ics = int(ics.vx.shape[0])
     entries, checks = [], {}
     for space_name in spaces:

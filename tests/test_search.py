@@ -361,7 +361,15 @@ def test_objective_states_by_name(scenario):
     np.testing.assert_array_equal(np.asarray(feasible.vx), np.asarray(every.vx)[keep])
     np.testing.assert_array_equal(np.asarray(feasible.rate), np.asarray(every.rate)[keep])
     assert objective_states("samples:3", scenario).vx.shape == (3,)
-    for bad in ("samples:0", "samples:x", "table2", ""):
+    # one head-on cell: the same state as the layout's own (12.5 cm/s, 2 deg/s)
+    one = objective_states("cell:12.5,2", scenario)
+    at = int(np.flatnonzero((np.abs(np.asarray(every.vx) + 0.125) < 1e-12)
+                            & (np.abs(np.asarray(every.rate) - np.radians(2.0)) < 1e-12))[0])
+    for field in ("vx", "vy", "rate"):
+        np.testing.assert_array_equal(np.asarray(getattr(one, field)),
+                                      np.asarray(getattr(every, field))[at:at + 1])
+    for bad in ("samples:0", "samples:x", "table2", "", "cell:0,2", "cell:5", "cell:a,b",
+                "cell:5,nan"):
         with pytest.raises(ValueError, match="ics"):
             objective_states(bad, scenario)
 
@@ -373,6 +381,8 @@ def test_benchmark_refuses_bad_arguments(capsys):
         robust_tuning.main(["--alpha", "2"])
     assert e.value.code == 2
     assert "--alpha" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="--ics: 'cell:5' is out of range"):
+        robust_tuning.main(["--ics", "cell:5", "--mc-samples", "0"])
 
 
 def test_determinism_compare_finds_every_kind_of_difference():

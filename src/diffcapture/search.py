@@ -56,20 +56,31 @@ def objective_states(spec: str, scenario: Scenario) -> TargetInitialState:
     "table3" (the 30 cells of the Table 3 layout), "table3-feasible" (those the impulse
     bound of `diffcapture.envelope` allows at this scenario's pose: the others' penalties
     cannot be lowered by any gains, and in a mean or a CVaR they would outweigh the cells
-    that can) or "samples:N" (N states drawn over the layout's ranges, seed 1)."""
+    that can), "samples:N" (N states drawn over the layout's ranges, seed 1) or
+    "cell:V0,W0" (one head-on state, V0 cm/s and W0 deg/s: can any gains pass this cell
+    on its own?)."""
     from diffcapture.conditions import ic_samples, table3_layout
     from diffcapture.envelope import layout_feasible
 
+    allowed = ("allowed \"table3-feasible\", \"table3\", \"samples:N\" with N >= 1 or "
+               "\"cell:V0,W0\" with V0 > 0 (cm/s) and W0 finite (deg/s)")
     if spec in ("table3", "table3-feasible"):
         states = target_states(*table3_layout().states())
         if spec == "table3-feasible":
             keep = layout_feasible(scenario, table3_layout()).ravel()
             states = jax.tree_util.tree_map(lambda x: x[keep], states)
         return states
+    if spec.startswith("cell:"):
+        try:
+            speed, rate = (float(v) for v in spec[len("cell:"):].split(","))
+        except ValueError:
+            speed, rate = math.nan, math.nan
+        if not (speed > 0 and math.isfinite(speed) and math.isfinite(rate)):
+            raise ValueError(f"ics: {spec!r} is out of range: {allowed}")
+        return target_states(np.array([180.0]), np.array([speed]), np.array([rate]))
     n = spec[len("samples:"):] if spec.startswith("samples:") else ""
     if not (n.isdigit() and int(n) >= 1):
-        raise ValueError(f"ics: {spec!r} is out of range: allowed \"table3-feasible\", "
-                         f"\"table3\" or \"samples:N\" with N >= 1")
+        raise ValueError(f"ics: {spec!r} is out of range: {allowed}")
     return ic_samples(int(n), seed=1, dtype=np.float64)
 
 
