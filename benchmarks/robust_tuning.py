@@ -144,8 +144,7 @@ def _args(argv=None):
               ("--hybrid-fraction", 0 < args.hybrid_fraction < 1, "0 < f < 1"),
               ("--sigma", 0 < args.sigma < 1e3, "a number > 0 (box units)"),
               ("--start-from", args.start_from is None or Path(args.start_from).is_file(),
-               "an existing gains file"),
-]
+               "an existing gains file")]
     for name, ok, allowed in checks:
         if not ok:
             ap.exit(2, f"{name}: {getattr(args, name[2:].replace('-', '_'))!r} is out of "
