@@ -301,9 +301,12 @@ def main(argv=None) -> dict:
         box = gain_box(parse_box(args.box))
         start_gains = (None if args.start_from is None
                        else load_gains(args.start_from, scenario))
+    except ScenarioError as e:
+        raise SystemExit(str(e)) from None
+    try:
         ics = objective_states(args.ics, scenario)
-    except (ScenarioError, ValueError) as e:
-        raise SystemExit(f"--{e}" if str(e).startswith("ics") else str(e)) from None
+    except ValueError as e:  # its message begins "ics: ", the field without the flag's "--"
+        raise SystemExit(f"--{e}") from None
     bundle = build_model(scenario)
     dev = jax.devices()[0]
     n_ics = int(ics.vx.shape[0])

@@ -57,15 +57,14 @@ def main(argv=None) -> dict:
             ap.exit(2, f"{name}: {getattr(args, name.lstrip('-'))!r} is out of range: "
                        f"allowed {allowed}\n")
 
-    from diffcapture import (Scenario, evaluate, gains_of, load_gains, run_batch,
-                             run_environment, search_space, target_states)
+    from diffcapture import (Scenario, evaluate, flat_params, gains_of, load_gains,
+                             run_batch, run_environment, search_space, target_states)
 
     scenario = Scenario()
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
     space = search_space("per-arm+pd", scenario.arms.n_arms)
     gains = load_gains(args.gains, scenario)
-    import jax
-    flat = np.asarray(space.flatten(space.encode(jax.device_get(gains))), float)
+    flat = flat_params(space, gains)  # no box: any set, outside a search's box too
     cand = stepped_sets(flat, args.step)
     batch = gains_of(space, cand, gains)
     m = len(cand)

@@ -69,7 +69,7 @@ _PUBLIC = {
     "cells_objective": "search", "AGGREGATES": "search",
     "objective_states": "search", "line_search_descent": "search",
     "tuner_gradient": "search", "gain_box": "search_box", "parse_box": "search_box",
-    "start_params": "search_box",
+    "start_params": "search_box", "flat_params": "search_box",
     "plot_search_traces": "plots.search",
     "step_stages": "stages", "profile_state": "stages",
     "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",

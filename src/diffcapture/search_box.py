@@ -96,15 +96,22 @@ def random_params(space: GainSpace, n: int, seed: int,
     return np.random.default_rng(seed).uniform(lo, hi, (n, lo.size))
 
 
+def flat_params(space: GainSpace, gains: Gains) -> np.ndarray:
+    """The flat log gains (P,) of one unbatched gain set, in `space.names` order, with no
+    box: the inverse of `gains_of`.
+
+    Raises ScenarioError naming a gain that is not > 0, or per-arm gains given to a shared
+    space."""
+    return np.asarray(space.flatten(space.encode(jax.device_get(gains))), float)
+
+
 def start_params(space: GainSpace, gains: Gains,
                  box: Mapping[str, tuple[float, float]] | None = None) -> np.ndarray:
-    """The flat log gains (P,) of one unbatched gain set (a gains file, for a warm start),
-    in `space.names` order.
+    """`flat_params` of a set a search starts from (a gains file, for a warm start).
 
     Raises ScenarioError naming a gain outside the box (searches clip to it, so the start
-    would silently move), a gain that is not > 0, or per-arm gains given to a shared
-    space."""
-    flat = np.asarray(space.flatten(space.encode(jax.device_get(gains))), float)
+    would silently move), and as `flat_params` does."""
+    flat = flat_params(space, gains)
     lo, hi = space_box(space, box)
     rel = 1e-9  # a gain written at a bound and read back may sit a rounding outside it
     for j, name in enumerate(space.names):
