@@ -9,9 +9,10 @@ Objective, the same for every method: the CVaR at level --alpha (default 1: the 
 a set of target initial states (--ics: "table3-feasible", the default, the Table 3 cells
 that the impulse bound of `diffcapture.envelope` allows, 20 of 30 at the default pose;
 "table3", all 30; or "samples:N", N states drawn over its ranges) of Eq. 15's J plus the
-tuner's Section 4.1
-penalties, actuator limits on, smooth saturation (`diffcapture.PopulationEvaluator`, the
-`Tuner`'s objective with `alpha`). Search spaces (--spaces): "impedance" (six gains shared
+tuner's Section 4.1 penalties, actuator limits on, smooth saturation
+(`diffcapture.PopulationEvaluator`, the `Tuner`'s objective with `alpha`;
+--search-saturation clip ranks random search and CMA-ES on the verdicts' physical clip
+instead). Search spaces (--spaces): "impedance" (six gains shared
 by the arms), "impedance+pd" (and the four base PD gains) and "per-arm+pd" (six gains per
 arm and the base PD gains), all in log-gain coordinates inside `diffcapture.space_box`
 (--box NAME=LOW:HIGH replaces one gain's range: a tuned set at a bound of the default box
@@ -92,6 +93,10 @@ def _args(argv=None):
     ap.add_argument("--aggregate", default="cvar", choices=("cvar", "cells"),
                     help='"cvar" (J + penalties) or "cells" (states passed first; '
                          'random search and CMA-ES only)')
+    ap.add_argument("--search-saturation", default="smooth", choices=("smooth", "clip"),
+                    help='the saturation of the searches\' objective: "smooth" (the '
+                         'tuner\'s, differentiable) or "clip" (the verdicts\' own; random '
+                         'search and CMA-ES only)')
     ap.add_argument("--population", type=int, default=32)
     ap.add_argument("--starts", type=int, default=12)
     ap.add_argument("--lr", type=float, default=0.1, help="Adam's step in log-gain space")
@@ -278,9 +283,10 @@ def main(argv=None) -> dict:
         for g in given:
             if g not in allowed:
                 raise SystemExit(f"{flag}: {g!r} is not one of {', '.join(allowed)}")
-    if args.aggregate == "cells":
-        for m in [m for m in methods if m in ("gradient", "hybrid")]:
-            print(f"{m} skipped: --aggregate cells is not differentiable")
+    for flag, asked in (("--aggregate cells", args.aggregate == "cells"),
+                        ("--search-saturation clip", args.search_saturation == "clip")):
+        for m in [m for m in methods if asked and m in ("gradient", "hybrid")]:
+            print(f"{m} skipped: {flag} is not differentiable")
             methods.remove(m)
     try:
         import evosax  # noqa: F401
@@ -293,7 +299,8 @@ def main(argv=None) -> dict:
             args.hybrid_from = "random search"
 
     # Actuator limits on (the scenario default has them off, as the paper does): the
-    # objective saturates smoothly at them and the verdicts clip at them.
+    # objective saturates smoothly at them (or clips, --search-saturation clip) and the
+    # verdicts clip at them.
     scenario = Scenario()
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
     # Arguments that need the package are checked before the model is built.
@@ -319,7 +326,8 @@ def main(argv=None) -> dict:
                               iterations=1000, schedule="constant",  # the budget stops it
                               chunk_steps=args.chunk_steps)
         ev = PopulationEvaluator(scenario, space, options, ics, alpha=args.alpha,
-                                 aggregate=args.aggregate)
+                                 aggregate=args.aggregate,
+                                 saturation=args.search_saturation)
         # Compile the forward rollout of a population x ICs batch and the host-side
         # scoring: one untimed evaluation, counted as compilation.
         t0 = time.perf_counter()
@@ -390,7 +398,7 @@ def main(argv=None) -> dict:
                             "wall_s": tr.wall_s[-1],
                             "rollouts": tr.rollouts[-1], "best_objective": tr.best[-1],
                             "steps": len(tr.wall_s), "compile_s": compile_s,
-                            # objective states passed (smooth saturation) by the best set
+                            # objective states passed (--search-saturation) by the best set
                             "objective_states_passed": (
                                 n_ics - int(tr.best[-1]) if args.aggregate == "cells"
                                 and np.isfinite(tr.best[-1]) else None),
@@ -445,7 +453,7 @@ def main(argv=None) -> dict:
                           f"states failed + CVaR/(1 + CVaR), CVaR alpha={args.alpha}"),
             "ics": args.ics, "n_ics": n_ics,
             "duration_s": args.duration or scenario.simulation.duration,
-            "saturation": "smooth",
+            "saturation": args.search_saturation,
             "actuator_limits": "on" if scenario.actuators.limits else "off"},
         "verdict": {"layout": "Table 3 (30 cells)", "saturation": "clip",
                     "duration_s": args.verdict_duration or scenario.simulation.duration,

@@ -175,6 +175,39 @@ def test_evaluator_cells_aggregate_is_the_same_rollouts_scored_by_count(scenario
                             aggregate="count")
 
 
+def test_evaluator_saturation_reaches_the_rollout(scenario, monkeypatch):
+    """saturation="clip" ranks on the physical clip the verdicts use: the evaluator asks
+    run_batch for it (and for "smooth" by default), and its scores are those of the
+    clipped rollouts. (Over a few steps the two saturations' scores can agree to float
+    precision, so the request itself is what is checked.)"""
+    import diffcapture.search as search
+    from diffcapture.batch import run_batch
+    from diffcapture.search_box import gains_of
+
+    asked = []
+
+    def spy(*args, **kwargs):
+        asked.append(kwargs["saturation"])
+        return run_batch(*args, **kwargs)
+
+    monkeypatch.setattr(search, "run_batch", spy)
+    limited = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
+    space = search_space("impedance", 2)
+    ics = ic_samples(1, seed=0, dtype=np.float64)
+    params = random_params(space, 2, seed=0)
+    options = TuneOptions(duration=TINY)
+    clipped = PopulationEvaluator(limited, space, options, ics, saturation="clip")
+    got = clipped(params)
+    PopulationEvaluator(limited, space, options, ics)(params)
+    assert asked == ["clip", "smooth"]
+    run = run_batch(limited, gains_of(space, params, clipped.fixed),
+                    jax.tree_util.tree_map(lambda x: np.tile(x, 2), clipped.ics),
+                    duration=TINY, saturation="clip")
+    np.testing.assert_array_equal(got["per_ic"][:, 0], clipped.score(run.result)[0])
+    with pytest.raises(ValueError, match="saturation: 'hard' is not one of clip, smooth"):
+        PopulationEvaluator(limited, space, options, ics, saturation="hard")
+
+
 def test_one_cma_es_generation_through_the_evaluator(evaluator):
     pytest.importorskip("evosax")
     from diffcapture.search import cma_generation
@@ -255,15 +288,18 @@ def test_benchmark_json_schema_on_a_tiny_run(scenario, tmp_path):
     assert 0.0 <= saved["montecarlo"]["defaults_success"] <= 1.0
 
 
-def test_benchmark_cells_aggregate_runs_only_the_derivative_free_methods(tmp_path):
+@pytest.mark.parametrize("saturation", ["smooth", "clip"])
+def test_benchmark_cells_aggregate_runs_only_the_derivative_free_methods(tmp_path, saturation):
     import robust_tuning
 
     result = robust_tuning.main([
-        "--spaces", "impedance", "--methods", "random search,gradient",
-        "--aggregate", "cells", "--duration", str(TINY), "--verdict-duration", str(TINY),
+        "--spaces", "impedance", "--methods", "random search,gradient,hybrid",
+        "--aggregate", "cells", "--search-saturation", saturation,
+        "--duration", str(TINY), "--verdict-duration", str(TINY),
         "--budget-s", "0.01", "--population", "3", "--ics", "samples:1",
         "--mc-samples", "0", "--out", str(tmp_path)])
     assert [m["method"] for m in result["methods"]] == ["random search"]
+    assert result["objective"]["saturation"] == saturation
     assert result["montecarlo"] is None and result["methods"][0]["montecarlo_success"] is None
     assert result["objective"]["aggregate"].startswith("states failed")
     (m,) = result["methods"]

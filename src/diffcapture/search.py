@@ -4,7 +4,7 @@ descent (`tune.Tuner`) and steepest descent with a batched line search
 (`line_search_descent`), each run to the same wall-time budget.
 
 The objective of a gain set is the tuner's (Eq. 15's J plus the Section 4.1 penalties,
-actuator limits on, smooth saturation) aggregated over a set of target initial states by
+actuator limits on, smooth saturation unless asked for the clip) aggregated over a set of target initial states by
 `objective.cvar` (alpha = 1: the mean). A search works in a `GainSpace`'s flat log-gain
 coordinates, inside the box of `search_box.space_box` (log-uniform over Table 2's family
 ranges by default, the rotational gains 10x the translational ones, as in Table 2), from
@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from diffcapture.actuation import SATURATIONS
 from diffcapture.batch import run_batch
 from diffcapture.conditions import TargetInitialState, target_states
 from diffcapture.control import Gains, make_gains
@@ -92,14 +93,24 @@ class PopulationEvaluator:
     `aggregate`: "cvar" (the default) is the CVaR at `alpha` over the states of J plus the
     requirement penalties, the tuner's objective; "cells" (`cells_objective`) puts the
     number of states passed first, for searches that widen the envelope and need no
-    gradient."""
+    gradient.
+
+    `saturation`: "smooth" (the default, the tuner's, so that a hybrid's two phases see
+    one objective) or "clip", the physical saturation that the Table 3 and Monte-Carlo
+    verdicts use. The two differ only where an actuator demands more than SMOOTH_KNEE
+    of its limit, which is where tuned sets sit; a search that needs no gradient can
+    rank on the clip and so on exactly what it will be judged by."""
 
     def __init__(self, scenario: Scenario, space: GainSpace, options: TuneOptions,
                  ics: TargetInitialState, *, alpha: float = 1.0, max_batch: int | None = None,
-                 fixed: Gains | None = None, aggregate: str = "cvar"):
+                 fixed: Gains | None = None, aggregate: str = "cvar",
+                 saturation: str = "smooth"):
         if aggregate not in AGGREGATES:
             raise ValueError(f"aggregate: {aggregate!r} is not one of {', '.join(AGGREGATES)}")
-        self.aggregate = aggregate
+        if saturation not in SATURATIONS:
+            raise ValueError(f"saturation: {saturation!r} is not one of "
+                             f"{', '.join(SATURATIONS)}")
+        self.aggregate, self.saturation = aggregate, saturation
         self.scenario, self.space, self.options, self.alpha = scenario, space, options, alpha
         self.duration = float(scenario.simulation.duration if options.duration is None
                               else options.duration)
@@ -117,7 +128,7 @@ class PopulationEvaluator:
         gains = jax.tree_util.tree_map(lambda x: np.repeat(x, N, axis=0), gains)
         ics = jax.tree_util.tree_map(lambda x: np.tile(x, n), self.ics)
         run = run_batch(self.scenario, gains, ics, duration=self.duration,
-                        max_batch=self.max_batch, saturation="smooth")
+                        max_batch=self.max_batch, saturation=self.saturation)
         self.rollouts += n * N
         loss, passed = self.score(run.result)
         loss = np.where(np.isfinite(loss), loss, np.inf).reshape(n, N)
