@@ -4,11 +4,12 @@ descent (`tune.Tuner`) and steepest descent with a batched line search
 (`line_search_descent`), each run to the same wall-time budget.
 
 The objective of a gain set is the tuner's (Eq. 15's J plus the Section 4.1 penalties,
-actuator limits on, smooth saturation unless asked for the clip) aggregated over a set of target initial states by
-`objective.cvar` (alpha = 1: the mean). A search works in a `GainSpace`'s flat log-gain
-coordinates, inside the box of `search_box.space_box` (log-uniform over Table 2's family
-ranges by default, the rotational gains 10x the translational ones, as in Table 2), from
-the box's centre or a warm start (`search_box.start_params`). Every forward evaluation of a
+actuator limits on, smooth saturation unless the clip is asked for) aggregated over a set
+of target initial states by `objective.cvar` (alpha = 1: the mean). A search works in a
+`GainSpace`'s flat log-gain coordinates, inside the box of `search_box.space_box`
+(log-uniform over Table 2's family ranges by default, the rotational gains 10x the
+translational ones, as in Table 2), from the box's centre or a warm start
+(`search_box.start_params`). Every forward evaluation of a
 population x initial states goes through `batch.run_batch` as one batch, so each
 generation of CMA-ES or each draw of random search is one batched rollout.
 """
