@@ -308,6 +308,25 @@ def test_benchmark_cells_aggregate_runs_only_the_derivative_free_methods(tmp_pat
     assert m["objective_states_passed"] == 1 - failed and failed in (0, 1)
 
 
+def test_benchmark_clip_saturation_skips_the_gradient_methods(tmp_path, capsys):
+    """The clip has no gradient where it binds, so under --search-saturation clip the
+    gradient and the hybrid are skipped (with a message naming the flag) whatever the
+    aggregate; the mean objective is kept."""
+    import robust_tuning
+
+    result = robust_tuning.main([
+        "--spaces", "impedance", "--methods", "random search,gradient,hybrid",
+        "--search-saturation", "clip", "--duration", str(TINY),
+        "--verdict-duration", str(TINY), "--budget-s", "0.01", "--population", "3",
+        "--ics", "samples:1", "--mc-samples", "0", "--out", str(tmp_path)])
+    assert [m["method"] for m in result["methods"]] == ["random search"]
+    assert result["objective"]["saturation"] == "clip"
+    assert result["objective"]["aggregate"].startswith("CVaR")
+    out = capsys.readouterr().out
+    assert "gradient skipped: --search-saturation clip is not differentiable" in out
+    assert "hybrid skipped: --search-saturation clip is not differentiable" in out
+
+
 def test_benchmark_hybrid_follows_its_first_phase_then_the_gradient(tmp_path):
     """With the same seed, the hybrid's first phase is the first-phase method's own run;
     then one gradient iteration from its best sets (the first always runs), which can only
