@@ -584,6 +584,20 @@ def test_start_params_round_trips_a_gains_file_and_refuses_what_a_box_would_move
         start_params(space, high)
     inside = start_params(space, high, gain_box({"k_R": (1.0, 1e4)}))
     assert abs(inside[space.names.index("k_R_arm1")] - np.log(5000.0)) <= EXACT * 10
+    # a search's set at a bound, rounded to float32 just past it (m_T's bound is 200:
+    # 200.00001525878906 is its float32 neighbour above), starts at the bound; a gain
+    # 1e-5 past it is a different set and is refused
+    j = space.names.index("m_T_arm2")
+    lo, hi = space_box(space)
+    for past, accepted in ((float(np.nextafter(np.float32(200.0), np.float32(300.0))), True),
+                           (200.0 * (1 + 1e-5), False)):
+        edge = dataclasses.replace(gains, impedance=dataclasses.replace(
+            gains.impedance, m_T=np.array([50.0, past])))
+        if accepted:
+            assert start_params(space, edge)[j] == hi[j] == np.log(200.0)
+        else:
+            with pytest.raises(ScenarioError, match=r"m_T_arm2 = 200.002 .*--box m_T="):
+                start_params(space, edge)
     # arms that differ cannot start a shared space
     with pytest.raises(ScenarioError, match="differ between the arms"):
         start_params(search_space("impedance", 2), high)

@@ -113,7 +113,10 @@ def start_params(space: GainSpace, gains: Gains,
     would silently move), and as `flat_params` does."""
     flat = flat_params(space, gains)
     lo, hi = space_box(space, box)
-    rel = 1e-9  # a gain written at a bound and read back may sit a rounding outside it
+    # A search's best set at a bound went through float32 (JAX's default), so it may sit
+    # one float32 rounding outside the bound: a relative error, which in log gains is an
+    # absolute one, of up to eps32 / 2 each way; 4 eps32 is allowed, and clipped.
+    rel = 4 * float(np.finfo(np.float32).eps)
     for j, name in enumerate(space.names):
         if not lo[j] - rel <= flat[j] <= hi[j] + rel:
             raise ScenarioError(
