@@ -603,6 +603,29 @@ def test_start_params_round_trips_a_gains_file_and_refuses_what_a_box_would_move
         start_params(search_space("impedance", 2), high)
 
 
+@pytest.mark.parametrize("box", [None, {"k_R": (1.25, 3e4), "c_R": (125.0, 2e6),
+                                   "c_T": (12.5, 2e4), "m_T": (0.25, 200.0)}])
+def test_start_params_takes_a_set_a_float32_search_wrote_at_every_bound(scenario, box):
+    """A search's best set at a bound is its float64 log gain rounded to float32, then
+    exp in float32: it is taken, for every gain at either bound, and starts inside the
+    box within that rounding (half a float32 spacing of the log gain, plus eps32 for an
+    exp good to an ulp)."""
+    from diffcapture.search_box import gain_box, gains_of, start_params
+
+    space = search_space("per-arm+pd", 2)
+    lo, hi = space_box(space, gain_box(box))
+    for bound in (lo, hi):
+        written = np.exp(bound.astype(np.float32)).astype(float)  # float32 exp, then repr
+        gains = jax.tree_util.tree_map(
+            lambda x: np.asarray(x)[0],
+            gains_of(space, np.log(written)[None], make_gains(scenario)))
+        start = start_params(space, gains, gain_box(box))
+        assert np.all((lo <= start) & (start <= hi))
+        rounding = 0.5 * np.spacing(np.abs(bound).astype(np.float32)).astype(float) \
+            + float(np.finfo(np.float32).eps)
+        assert np.all(np.abs(start - bound) <= rounding)
+
+
 def test_random_search_from_a_start_evaluates_it_first():
     from diffcapture.search import random_search
 

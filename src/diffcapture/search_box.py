@@ -113,12 +113,15 @@ def start_params(space: GainSpace, gains: Gains,
     would silently move), and as `flat_params` does."""
     flat = flat_params(space, gains)
     lo, hi = space_box(space, box)
-    # A search's best set at a bound went through float32 (JAX's default), so it may sit
-    # one float32 rounding outside the bound: a relative error, which in log gains is an
-    # absolute one, of up to eps32 / 2 each way; 4 eps32 is allowed, and clipped.
-    rel = 4 * float(np.finfo(np.float32).eps)
+    # A search's best set went through float32 (JAX's default): its log gain was rounded
+    # to float32 (up to half the float32 spacing at that log gain) and exp, good to an
+    # ulp, rounded again (up to eps32 relative, the same in log gains). So a set at a
+    # bound may sit that far past it; twice that is allowed, and the start clipped.
+    eps32 = float(np.finfo(np.float32).eps)
+    slack_lo, slack_hi = (np.spacing(np.abs(b).astype(np.float32)).astype(float)
+                          + 2 * eps32 for b in (lo, hi))
     for j, name in enumerate(space.names):
-        if not lo[j] - rel <= flat[j] <= hi[j] + rel:
+        if not lo[j] - slack_lo[j] <= flat[j] <= hi[j] + slack_hi[j]:
             raise ScenarioError(
                 f"start gain {name} = {math.exp(flat[j]):.6g} is outside the search box "
                 f"[{math.exp(lo[j]):.6g}, {math.exp(hi[j]):.6g}]: widen it (--box "
