@@ -12,11 +12,11 @@ that the impulse bound of `diffcapture.envelope` allows, 20 of 30 at the default
 tuner's Section 4.1 penalties, actuator limits on, smooth saturation
 (`diffcapture.PopulationEvaluator`, the `Tuner`'s objective with `alpha`;
 --search-saturation clip ranks random search and CMA-ES on the verdicts' physical clip
-instead). Search spaces (--spaces): "impedance" (six gains shared
-by the arms), "impedance+pd" (and the four base PD gains) and "per-arm+pd" (six gains per
-arm and the base PD gains), all in log-gain coordinates inside `diffcapture.space_box`
-(--box NAME=LOW:HIGH replaces one gain's range: a tuned set at a bound of the default box
-says the box may be what stops the search).
+instead). Search spaces (--spaces): "impedance" (six gains shared by the arms),
+"impedance+pd" (and the four base PD gains) and "per-arm+pd" (six gains per arm and the
+base PD gains), all in log-gain coordinates inside `diffcapture.space_box` (--box
+NAME=LOW:HIGH replaces one gain's range: a tuned set at a bound of the default box says
+the box may be what stops the search).
 
 --start-from GAINS_FILE warm-starts every method from a set one has (a per-arm file for
 per-arm+pd): CMA-ES is centred there with step --sigma (box units), random search's first

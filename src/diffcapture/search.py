@@ -9,9 +9,9 @@ of target initial states by `objective.cvar` (alpha = 1: the mean). A search wor
 `GainSpace`'s flat log-gain coordinates, inside the box of `search_box.space_box`
 (log-uniform over Table 2's family ranges by default, the rotational gains 10x the
 translational ones, as in Table 2), from the box's centre or a warm start
-(`search_box.start_params`). Every forward evaluation of a
-population x initial states goes through `batch.run_batch` as one batch, so each
-generation of CMA-ES or each draw of random search is one batched rollout.
+(`search_box.start_params`). Every forward evaluation of a population x initial states
+goes through `batch.run_batch` as one batch, so each generation of CMA-ES or each draw of
+random search is one batched rollout.
 """
 
 from __future__ import annotations
