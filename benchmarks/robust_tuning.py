@@ -129,6 +129,10 @@ def _args(argv=None):
                          "search's first draw and the gradient's first start are it")
     ap.add_argument("--sigma", type=float, default=0.25,
                     help="CMA-ES's initial step in box units ([0, 1] per gain)")
+    ap.add_argument("--set", metavar="SECTION.KEY=VALUE", action="append", default=[],
+                    dest="overrides",
+                    help="override one scenario value after the benchmark's own (actuator "
+                         "limits on), e.g. actuators.base_torque_limit=300; repeatable")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default="benchmarks/results")
@@ -274,7 +278,8 @@ def main(argv=None) -> dict:
                              make_gains, random_params, random_search, search_space,
                              SEARCH_SPACES, layout_feasible, table3_layout,
                              table3_pass_counts, gains_toml_text, tables_from_gains,
-                             run_environment, objective_states)
+                             run_environment, objective_states, parse_override,
+                             scenario_from_dict)
 
     spaces = [s for s in args.spaces.split(",") if s]
     methods = [m for m in args.methods.split(",") if m]
@@ -305,6 +310,8 @@ def main(argv=None) -> dict:
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
     # Arguments that need the package are checked before the model is built.
     try:
+        for text in args.overrides:
+            scenario = scenario_from_dict(parse_override(text), scenario)
         box = gain_box(parse_box(args.box))
         start_gains = (None if args.start_from is None
                        else load_gains(args.start_from, scenario))
@@ -448,7 +455,9 @@ def main(argv=None) -> dict:
         "benchmark": "robust tuning at equal wall time", **run_environment(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "deterministic_ops": DETERMINISTIC_OPS in os.environ.get("XLA_FLAGS", "").split(),
-        "scale": "CPU" if dev.platform == "cpu" else "GPU", "objective": {
+        "scale": "CPU" if dev.platform == "cpu" else "GPU",
+        # The scenario is the package's default with actuator limits on, then these.
+        "scenario_overrides": list(args.overrides), "objective": {
             "aggregate": (f"CVaR alpha={args.alpha}" if args.aggregate == "cvar" else
                           f"states failed + CVaR/(1 + CVaR), CVaR alpha={args.alpha}"),
             "ics": args.ics, "n_ics": n_ics,

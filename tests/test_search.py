@@ -670,9 +670,15 @@ def test_benchmark_warm_start_and_box_in_the_json(scenario, tmp_path):
         "--spaces", "impedance+pd", "--methods", "random search",
         "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
         "--population", "3", "--ics", "samples:1", "--mc-samples", "0",
-        "--start-from", str(path), "--box", "kp_T=0.5:300", "--out", str(tmp_path)])
+        "--start-from", str(path), "--box", "kp_T=0.5:300", "--out", str(tmp_path),
+        "--set", "target.inertia=15790", "--set", "actuators.limits=false"])
     assert result["start_from"] == str(path)
     assert result["search_box"]["kp_T"] == [0.5, 300.0]
+    # --set reaches the scenario the objective and the verdicts use: limits off, and
+    # twice the target's inertia leaves the impulse bound 9 of the 30 cells (20 at 1x).
+    assert result["scenario_overrides"] == ["target.inertia=15790", "actuators.limits=false"]
+    assert result["objective"]["actuator_limits"] == "off"
+    assert result["verdict"]["impulse_bound_feasible_count"] == 9
     (m,) = result["methods"]
     # random search's first draw is the start (the defaults), whose objective is finite
     assert np.isfinite(m["best_objective"])
@@ -680,3 +686,5 @@ def test_benchmark_warm_start_and_box_in_the_json(scenario, tmp_path):
         robust_tuning.main(["--box", "kp_T=3:1", "--mc-samples", "0"])
     with pytest.raises(SystemExit):
         robust_tuning.main(["--start-from", str(tmp_path / "missing.toml")])
+    with pytest.raises(SystemExit, match="actuators.base_torque_limit"):
+        robust_tuning.main(["--set", "actuators.base_torque_limit=-1", "--mc-samples", "0"])
