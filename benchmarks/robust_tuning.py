@@ -439,6 +439,10 @@ def main(argv=None) -> dict:
     set_tables = [tables_from_gains(jax.tree_util.tree_map(lambda x: np.asarray(x)[i],
                                                             all_sets))
                   for i in range(len(entries) + 1)]
+    # What the verdicts were judged under, for the gains files' headers.
+    verdict_terms = ("limits on, clip" if scenario.actuators.limits else "limits off")
+    if args.overrides:
+        verdict_terms += "; " + ", ".join(args.overrides)
     for i, e in enumerate(entries):
         e["table3_pass_count"] = int(counts[i])
         e["best_gains"] = gains_row(all_sets, i)
@@ -448,7 +452,7 @@ def main(argv=None) -> dict:
         (out / name).parent.mkdir(parents=True, exist_ok=True)
         (out / name).write_text(gains_toml_text(
             set_tables[i], f"robust_tuning.py: best {e['method']} set in the "
-            f"{e['space']} space; Table 3 (limits on, clip): {e['table3_pass_count']}/30"))
+            f"{e['space']} space; Table 3 ({verdict_terms}): {e['table3_pass_count']}/30"))
         e["gains_file"] = name
     montecarlo = montecarlo_success(args, scenario, entries, set_tables)
     result = {

@@ -682,6 +682,8 @@ def test_benchmark_warm_start_and_box_in_the_json(scenario, tmp_path):
     (m,) = result["methods"]
     # random search's first draw is the start (the defaults), whose objective is finite
     assert np.isfinite(m["best_objective"])
+    header = (tmp_path / m["gains_file"]).read_text().splitlines()[0]
+    assert "limits off; target.inertia=15790, actuators.limits=false" in header
     with pytest.raises(SystemExit, match="box"):
         robust_tuning.main(["--box", "kp_T=3:1", "--mc-samples", "0"])
     with pytest.raises(SystemExit):
