@@ -90,12 +90,11 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     periods = _periods(args.periods)
     jax.config.update("jax_enable_x64", not args.float32)
-    from diffcapture import (Rollout, Scenario, TargetInitialState, build_model, evaluate,
-                             make_gains, parse_override, scenario_from_dict, stack_gains)
+    from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
+                             build_model, evaluate, make_gains, scenario_from_dict,
+                             stack_gains)
 
-    base = Scenario()
-    for text in args.overrides:
-        base = scenario_from_dict(parse_override(text), base)
+    base = apply_overrides(Scenario(), args.overrides)
 
     # One run per time step (dt, dt/2, ...) or per controller period at dt.
     settings = ([{"simulation": {"dt": args.dt}, "controller": {"period_steps": p}}

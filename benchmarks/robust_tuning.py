@@ -278,8 +278,7 @@ def main(argv=None) -> dict:
                              make_gains, random_params, random_search, search_space,
                              SEARCH_SPACES, layout_feasible, table3_layout,
                              table3_pass_counts, gains_toml_text, tables_from_gains,
-                             run_environment, objective_states, parse_override,
-                             scenario_from_dict)
+                             run_environment, objective_states, apply_overrides)
 
     spaces = [s for s in args.spaces.split(",") if s]
     methods = [m for m in args.methods.split(",") if m]
@@ -310,8 +309,7 @@ def main(argv=None) -> dict:
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators, limits=True))
     # Arguments that need the package are checked before the model is built.
     try:
-        for text in args.overrides:
-            scenario = scenario_from_dict(parse_override(text), scenario)
+        scenario = apply_overrides(scenario, args.overrides)
         box = gain_box(parse_box(args.box))
         start_gains = (None if args.start_from is None
                        else load_gains(args.start_from, scenario))

@@ -52,17 +52,14 @@ def main(argv=None) -> int:
     import numpy as np
 
     from diffcapture import (GainSpace, Scenario, TargetInitialState, TuneOptions, Tuner,
-                             build_model, make_gains, parse_override, scenario_from_dict,
-                             stack_gains)
+                             apply_overrides, build_model, make_gains, stack_gains)
 
-    s = Scenario()
     overrides = list(args.overrides)
     if args.dt is not None:
         overrides.append(f"simulation.dt={args.dt}")
     if args.period_steps is not None:
         overrides.append(f"controller.period_steps={args.period_steps}")
-    for text in overrides:
-        s = scenario_from_dict(parse_override(text), s)
+    s = apply_overrides(Scenario(), overrides)
     dtype = jnp.float32 if args.float32 else jnp.float64
     options = TuneOptions(iterations=1, duration=args.duration, chunk_steps=args.chunk_steps,
                           tune_base_pd=args.tune_base_pd, checkpoint=not args.no_checkpoint,

@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import argparse
 
-from diffcapture import (ProgressBar, Scenario, parse_override, plot_calibration,
-                         run_calibration, sample_design, scenario_from_dict,
-                         write_calibration_outputs)
+from diffcapture import (ProgressBar, Scenario, apply_overrides, plot_calibration,
+                         run_calibration, sample_design, write_calibration_outputs)
 
 
 def main() -> None:
@@ -29,9 +28,7 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], dest="overrides",
                    metavar="SECTION.KEY=VALUE")
     args = p.parse_args()
-    scenario = Scenario()
-    for text in args.overrides:
-        scenario = scenario_from_dict(parse_override(text), scenario)
+    scenario = apply_overrides(Scenario(), args.overrides)
     res = run_calibration(scenario, sample_design(args.n, args.seed), duration=args.duration,
                           max_batch=args.max_batch, cache_dir=f"{args.out}/chunks",
                           progress=ProgressBar("calibrate"))

@@ -16,8 +16,8 @@ import argparse
 
 import jax
 
-from diffcapture import (ProgressBar, Scenario, parse_override, run_grid, scenario_from_dict,
-                         table2_grid, write_grid_outputs)
+from diffcapture import (ProgressBar, Scenario, apply_overrides, run_grid, table2_grid,
+                         write_grid_outputs)
 
 
 def main() -> None:
@@ -30,9 +30,7 @@ def main() -> None:
     args = p.parse_args()
     if args.float64:
         jax.config.update("jax_enable_x64", True)
-    scenario = Scenario()
-    for text in args.overrides:
-        scenario = scenario_from_dict(parse_override(text), scenario)
+    scenario = apply_overrides(Scenario(), args.overrides)
     res = run_grid(table2_grid(scenario), scenario, duration=args.duration,
                    cache_dir=f"{args.out}/chunks", progress=ProgressBar("Table 2"))
     summary = write_grid_outputs(res, scenario, args.out)

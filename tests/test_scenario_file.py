@@ -11,8 +11,8 @@ import pytest
 from diffcapture import cli
 from diffcapture.errors import ScenarioError
 from diffcapture.scenario import Link, Plate, Scenario, Target
-from diffcapture.scenario_io import (FIELD_DOCS, load_scenario, parse_override,
-                                     scenario_from_dict, scenario_to_toml)
+from diffcapture.scenario_io import (FIELD_DOCS, apply_overrides, load_scenario,
+                                     parse_override, scenario_from_dict, scenario_to_toml)
 
 
 def _all_keys(s: Scenario) -> set[str]:
@@ -77,6 +77,17 @@ def test_cli_writes_the_file_that_it_reads(tmp_path, capsys):
     path = tmp_path / "mine.toml"
     assert cli.main(["scenario", "--set", "target.mass=3000", "--write", str(path)]) == 0
     assert load_scenario(path) == scenario_from_dict(parse_override("target.mass=3000"))
+
+
+def test_overrides_apply_in_order_and_a_bad_one_is_named():
+    s = apply_overrides(Scenario(), ["target.mass=3000", "actuators.limits=true",
+                                     "target.mass=2500"])
+    assert s.target.mass == 2500.0  # the later one wins
+    assert s.actuators.limits is True
+    assert s.replace(target=Scenario().target, actuators=Scenario().actuators) == Scenario()
+    assert apply_overrides(Scenario(), []) == Scenario()
+    with pytest.raises(ScenarioError, match="actuators.base_torque_limit"):
+        apply_overrides(Scenario(), ["actuators.base_torque_limit=-1"])
 
 
 @pytest.mark.parametrize("text, expected", [

@@ -15,7 +15,7 @@ _PUBLIC = {
     "Scenario": "scenario",
     "load_scenario": "scenario_io", "scenario_from_dict": "scenario_io",
     "scenario_to_dict": "scenario_io", "scenario_to_toml": "scenario_io",
-    "parse_override": "scenario_io",
+    "parse_override": "scenario_io", "apply_overrides": "scenario_io",
     "ModelBundle": "mjcf", "build_model": "mjcf", "export_mjcf": "mjcf",
     "Gains": "control", "ImpedanceGains": "control", "BasePDGains": "control",
     "make_gains": "control", "stack_gains": "control",

@@ -8,7 +8,7 @@ import math
 import tomllib
 import typing
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterable, Mapping
 
 from diffcapture.errors import ScenarioError
 from diffcapture.scenario import Link, Scenario, short_repr, is_finite
@@ -133,6 +133,15 @@ def parse_override(text: str) -> dict[str, Any]:
         if set(parsed) != {"v"}:
             raise ScenarioError(f"--set {text!r}: {form}")
     return {section: {key: value}}
+
+
+def apply_overrides(s: Scenario, texts: Iterable[str]) -> Scenario:
+    """`s` with every `section.key=value` of `texts` applied in order (a later one wins):
+    what each command's and script's repeatable --set does. A bad one raises
+    ScenarioError naming its field."""
+    for text in texts:
+        s = scenario_from_dict(parse_override(text), s)
+    return s
 
 
 def scenario_to_dict(s: Scenario) -> dict[str, Any]:

@@ -29,12 +29,10 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
 def scenario_from_args(args):
     """The scenario of --scenario (or the defaults) with every --set applied in order."""
     from diffcapture.scenario import Scenario
-    from diffcapture.scenario_io import load_scenario, parse_override, scenario_from_dict
+    from diffcapture.scenario_io import apply_overrides, load_scenario
 
     s = load_scenario(args.scenario) if getattr(args, "scenario", None) else Scenario()
-    for text in getattr(args, "overrides", []):
-        s = scenario_from_dict(parse_override(text), s)
-    return s
+    return apply_overrides(s, getattr(args, "overrides", []))
 
 
 def floats(text: str) -> list[float]:
