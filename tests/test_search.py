@@ -641,6 +641,29 @@ def test_random_search_from_a_start_evaluates_it_first():
 
 @pytest.mark.skipif(not __import__("importlib").util.find_spec("evosax"),
                     reason="CMA-ES needs the optional evosax")
+def test_cma_es_from_a_start_evaluates_it_first():
+    """A warm-started CMA-ES is never worse than its start: the start itself is the first
+    generation's first candidate (and only the first generation's), so the trace's first
+    best is at most the start's loss."""
+    from diffcapture.search import cma_es
+
+    ev = _Quadratic()
+    lo, hi = space_box(ev.space)
+    start = lo + 0.37 * (hi - lo)
+    trace = cma_es(ev, 3.0, population=6, seed=1, sigma=0.25, start=start,
+                   clock=_ticking_clock())
+    assert len(ev.asked) == 3
+    np.testing.assert_array_equal(ev.asked[0][0], start)
+    assert not np.any(np.all(ev.asked[0][1:] == start, axis=1))
+    assert not np.any(np.all(ev.asked[1] == start, axis=1))
+    assert trace.best[0] <= float(((start - ev.centre) ** 2).sum())
+    cold = _Quadratic()
+    cma_es(cold, 0.5, population=6, seed=1, sigma=0.25, clock=_ticking_clock())
+    assert not np.any(np.all(cold.asked[0] == start, axis=1))
+
+
+@pytest.mark.skipif(not __import__("importlib").util.find_spec("evosax"),
+                    reason="CMA-ES needs the optional evosax")
 def test_cma_es_warm_start_centres_the_first_generation_on_the_start():
     """The distribution starts at the given set: its mean is the start (to float32 in box
     units), and a small sigma keeps every first-generation candidate near it."""

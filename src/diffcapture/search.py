@@ -224,7 +224,9 @@ class CMAES:
     """evosax's CMA-ES in a space's box (`box`, a `gain_box`) scaled to [0, 1]^P, started
     at its centre, or at `start` (flat log gains (P,), `start_params`: a warm start from
     a set one has), with step `sigma` in those box units; candidates are clipped to the
-    box before evaluation. Needs the optional `evosax` package. `warm_up()` compiles ask
+    box before evaluation. `ask(with_start=True)` puts the start itself in place of the
+    first candidate (mean injection), so that a warm-started search evaluates the set it
+    began from. Needs the optional `evosax` package. `warm_up()` compiles ask
     and tell (twice: the state's types settle after the first tell) on made-up fitness,
     so that a timed search excludes it."""
 
@@ -236,6 +238,7 @@ class CMAES:
             raise ScenarioError(f"CMA-ES sigma = {sigma!r} is out of range: allowed a "
                                 "finite number > 0 (box units; 0.25 by default)")
         self.lo, self.hi = space_box(space, box)
+        self.start = None if start is None else np.asarray(start, float)
         self.centre = (np.full(self.lo.size, 0.5) if start is None else
                        np.clip((np.asarray(start, float) - self.lo)
                                / (self.hi - self.lo), 0.0, 1.0))
@@ -249,12 +252,18 @@ class CMAES:
         self.state = self.es.init(sub, jnp.asarray(self.centre, jnp.result_type(float)),
                                   self.params)
 
-    def ask(self) -> np.ndarray:
-        """The next generation's candidates as flat log gains (n, P)."""
+    def ask(self, with_start: bool = False) -> np.ndarray:
+        """The next generation's candidates as flat log gains (n, P); with `with_start`
+        (and a start given) the first is the start, which `tell` then ranks with the
+        others at its box position."""
         self.key, sub = jax.random.split(self.key)
         z, self._asked = self.es.ask(sub, self.state, self.params)
         self._z = np.clip(np.asarray(z, float), 0.0, 1.0)
-        return self.lo + self._z * (self.hi - self.lo)
+        flat = self.lo + self._z * (self.hi - self.lo)
+        if with_start and self.start is not None:
+            self._z[0] = self.centre
+            flat[0] = self.start
+        return flat
 
     def tell(self, losses: np.ndarray) -> None:
         """Updates the distribution from the candidates' losses (inf or NaN: worst)."""
@@ -280,14 +289,15 @@ def cma_es(evaluate: PopulationEvaluator, budget_s: float, population: int,
            **kw) -> SearchTrace:
     """CMA-ES (`CMAES` in `box`, from its centre or from `start`, compiled before the
     clock starts), one generation = one batched evaluation, until the budget; the trace
-    keeps the `keep_top` best candidates (a hybrid's starts)."""
+    keeps the `keep_top` best candidates (a hybrid's starts). A warm start is the first
+    generation's first candidate, so the search is never worse than where it began."""
     opt = CMAES(evaluate.space, population, seed, sigma, box=box, start=start)
     t0 = time.perf_counter()
     opt.warm_up()
     trace = SearchTrace("CMA-ES", compile_s=time.perf_counter() - t0, keep_top=keep_top)
 
     def step(k):
-        flat = opt.ask()
+        flat = opt.ask(with_start=k == 0)
         losses = evaluate(flat)["loss"]
         opt.tell(losses)
         return population * evaluate.n_ics, losses, flat
