@@ -37,7 +37,11 @@ Methods (--methods), each stopped at --budget-s seconds of wall time after compi
   --line-search STEPS, steepest descent instead, each step trying those step sizes along
   -g/|g| at every start in one batched forward evaluation
   (`diffcapture.line_search_descent`; the objective is only piecewise smooth, so a fixed
-  step is a gamble);
+  step is a gamble); with --smoothed SIGMA:PAIRS as well, the gradient is that of the
+  objective smoothed by a Gaussian of SIGMA (log-gain units), estimated from PAIRS
+  antithetic pairs of forward evaluations (`diffcapture.SmoothedGradient`) instead of
+  forward-mode autodiff, so it also runs with --aggregate cells and --search-saturation
+  clip;
 - hybrid: --hybrid-from (CMA-ES, the default, or random search) for --hybrid-fraction
   of the budget, then the gradient from the --starts best sets it evaluated for the rest.
   With the same --seed, on a deterministic device (a CPU, or a GPU with --deterministic),
@@ -104,6 +108,11 @@ def _args(argv=None):
                     help="comma-separated step sizes (log-gain units, e.g. 0.01,0.03,0.1): "
                          "the gradient and the hybrid descend along the gradient with a "
                          "batched line search over them instead of Adam")
+    ap.add_argument("--smoothed", default=None, metavar="SIGMA:PAIRS",
+                    help="with --line-search: descend along the gradient of the objective "
+                         "smoothed by a Gaussian of SIGMA (log-gain units, e.g. 0.03), "
+                         "estimated from PAIRS antithetic pairs of evaluations, instead of "
+                         "the autodiff gradient")
     ap.add_argument("--differentiated-s", type=float, default=None)
     ap.add_argument("--chunk-steps", type=int, default=None,
                     help="steps per checkpointed chunk of the gradient's rollout (the "
@@ -142,6 +151,13 @@ def _args(argv=None):
                                   if args.line_search else None)
     except ValueError:
         args.line_search_steps = ()
+    args.smoothing = None
+    if args.smoothed is not None:
+        sigma, _, pairs = args.smoothed.partition(":")
+        try:
+            args.smoothing = (float(sigma), int(pairs))
+        except ValueError:
+            args.smoothing = ()
     checks = [("--line-search", args.line_search_steps is None
                or (args.line_search_steps and min(args.line_search_steps) > 0),
                "comma-separated numbers > 0"),
@@ -150,6 +166,13 @@ def _args(argv=None):
               ("--population", args.population >= 2, "an integer >= 2"),
               ("--starts", args.starts >= 1, "an integer >= 1"),
               ("--mc-samples", args.mc_samples >= 0, "an integer >= 0"),
+              ("--smoothed", args.smoothing is None or (
+                  len(args.smoothing) == 2 and 0 < args.smoothing[0] < 1e3
+                  and args.smoothing[1] >= 1),
+               "SIGMA:PAIRS, a number > 0 (log-gain units) and an integer >= 1"),
+              ("--smoothed", args.smoothing is None or bool(args.line_search_steps),
+               "only with --line-search (the smoothed gradient gives the line search "
+               "its direction)"),
               ("--hybrid-fraction", 0 < args.hybrid_fraction < 1, "0 < f < 1"),
               ("--sigma", 0 < args.sigma < 1e3, "a number > 0 (box units)"),
               ("--start-from", args.start_from is None or Path(args.start_from).is_file(),
@@ -162,11 +185,15 @@ def _args(argv=None):
 
 
 def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: str,
-                   offset=None, line_search: tuple[float, ...] | None = None, box=None):
+                   offset=None, line_search: tuple[float, ...] | None = None, box=None,
+                   smoothing: tuple[float, int] | None = None, seed: int = 0):
     """The Tuner's run from flat starts (S, P), as a SearchTrace continuing `offset`:
     Adam, or with `line_search` steepest descent along the Tuner's gradient with those
-    step sizes tried in one batch inside `box` (`diffcapture.line_search_descent`)."""
-    from diffcapture import SearchTrace, gains_of, line_search_descent, tuner_gradient
+    step sizes tried in one batch inside `box` (`diffcapture.line_search_descent`), or
+    with `smoothing` (sigma, pairs) as well along `diffcapture.SmoothedGradient`'s
+    estimate (no Tuner needed)."""
+    from diffcapture import (SearchTrace, SmoothedGradient, gains_of, line_search_descent,
+                             tuner_gradient)
 
     trace = SearchTrace(method)
     t0, r0 = 0.0, 0
@@ -176,9 +203,12 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
         trace.best_params, trace.compile_s = offset.best_params, offset.compile_s
         t0, r0 = offset.wall_s[-1], offset.rollouts[-1]
     if line_search:
-        return line_search_descent(ev, tuner_gradient(tuner, ev, ics), params, budget_s,
-                                   steps=line_search, box=box,
-                                   trace=trace, offset_s=t0, offset_rollouts=r0)
+        gradient = (tuner_gradient(tuner, ev, ics) if smoothing is None else
+                    SmoothedGradient(ev, *smoothing, seed=seed, box=box))
+        return line_search_descent(ev, gradient, params, budget_s, steps=line_search,
+                                   box=box, trace=trace, offset_s=t0, offset_rollouts=r0,
+                                   gradient_evaluations=getattr(
+                                       gradient, "evaluations_per_point", 1))
     res = tuner.run(gains_of(ev.space, params, ev.fixed), ics, budget_s=budget_s - t0)
     h = res.history
     elapsed = t0
@@ -289,7 +319,8 @@ def main(argv=None) -> dict:
                 raise SystemExit(f"{flag}: {g!r} is not one of {', '.join(allowed)}")
     for flag, asked in (("--aggregate cells", args.aggregate == "cells"),
                         ("--search-saturation clip", args.search_saturation == "clip")):
-        for m in [m for m in methods if asked and m in ("gradient", "hybrid")]:
+        for m in [m for m in methods if asked and m in ("gradient", "hybrid")
+                  and args.smoothing is None]:
             print(f"{m} skipped: {flag} is not differentiable")
             methods.remove(m)
     try:
@@ -349,10 +380,13 @@ def main(argv=None) -> dict:
         warm = dict(box=box, start=start)
         tuner, grad_iter_s = None, None
         if {"gradient", "hybrid"} & set(methods):
-            tuner = Tuner(bundle, options, alpha=args.alpha,
-                          differentiated_s=args.differentiated_s)
             t0 = time.perf_counter()
-            tuner.evaluate(gains_of(space, starts, ev.fixed), ics)  # compiles the step
+            if args.smoothing is None:
+                tuner = Tuner(bundle, options, alpha=args.alpha,
+                              differentiated_s=args.differentiated_s)
+                tuner.evaluate(gains_of(space, starts, ev.fixed), ics)  # compiles the step
+            else:  # the smoothed gradient's batch: each start and its 2 x pairs neighbours
+                ev(np.repeat(starts, 1 + 2 * args.smoothing[1], axis=0))
             if args.line_search_steps:  # and the line search's batch of candidates
                 ev(np.repeat(starts, len(args.line_search_steps), axis=0))
             grad_compile_s = time.perf_counter() - t0
@@ -366,7 +400,8 @@ def main(argv=None) -> dict:
                             sigma=args.sigma, **warm)
             elif method == "gradient":
                 tr = gradient_trace(tuner, ev, starts, ics, args.budget_s, method,
-                                    line_search=args.line_search_steps, box=box)
+                                    line_search=args.line_search_steps, box=box,
+                                    smoothing=args.smoothing, seed=args.seed)
                 grad_iter_s = tr.wall_s[0]
             else:
                 # The same seed as the first phase's own run: the hybrid follows it
@@ -383,7 +418,7 @@ def main(argv=None) -> dict:
                 if grad_iter_s is None or grad_iter_s <= left:
                     tr = gradient_trace(tuner, ev, best, ics, args.budget_s, method,
                                         offset=pre, line_search=args.line_search_steps,
-                                        box=box)
+                                        box=box, smoothing=args.smoothing, seed=args.seed)
                 else:
                     tr = pre
                     print(f"  hybrid: {left:.1f} s left, less than one gradient iteration "
@@ -398,7 +433,12 @@ def main(argv=None) -> dict:
                             **({"descent": ("line search over steps "
                                             f"{list(args.line_search_steps)}"
                                             if args.line_search_steps
-                                            else f"Adam, lr {args.lr}")}
+                                            else f"Adam, lr {args.lr}"),
+                                "gradient": (
+                                    "forward-mode autodiff" if args.smoothing is None
+                                    else "Gaussian-smoothed, sigma "
+                                         f"{args.smoothing[0]} (log-gain units), "
+                                         f"{args.smoothing[1]} antithetic pairs")}
                                if method in ("gradient", "hybrid") else {}),
                             "wall_s": tr.wall_s[-1],
                             "rollouts": tr.rollouts[-1], "best_objective": tr.best[-1],

@@ -383,6 +383,32 @@ def test_benchmark_gradient_with_a_line_search(tmp_path):
     assert out["descent"]["best"][0] <= at["evaluator"] * (1 + 1e-9)
 
 
+def test_benchmark_smoothed_gradient_runs_on_the_cells_objective(tmp_path, capsys):
+    """--smoothed needs no differentiable objective: with --aggregate cells the gradient
+    method runs (it is skipped without --smoothed), each step costing every start its
+    2 x pairs + 1 evaluations and the step sizes; the entry says which gradient ran."""
+    import robust_tuning
+
+    result = robust_tuning.main([
+        "--spaces", "impedance", "--methods", "gradient", "--line-search", "0.01,0.1",
+        "--smoothed", "0.03:2", "--aggregate", "cells",
+        "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
+        "--starts", "2", "--ics", "samples:1", "--mc-samples", "0",
+        "--out", str(tmp_path)])
+    (m,) = result["methods"]
+    assert m["gradient"] == ("Gaussian-smoothed, sigma 0.03 (log-gain units), "
+                             "2 antithetic pairs")
+    # one step: 2 starts x 1 state x (5 evaluations for the gradient + 2 step sizes)
+    assert m["steps"] == 1 and m["rollouts"] == 2 * (5 + 2)
+    assert np.isfinite(m["best_objective"])
+    for bad, says in ((["--smoothed", "0.03:2"], "only with --line-search"),
+                      (["--line-search", "0.1", "--smoothed", "0.03"], "SIGMA:PAIRS"),
+                      (["--line-search", "0.1", "--smoothed", "-1:2"], "SIGMA:PAIRS")):
+        with pytest.raises(SystemExit):
+            robust_tuning.main(bad)
+        assert says in capsys.readouterr().err
+
+
 def test_deterministic_flag_is_added_before_jax_starts_and_refused_after(monkeypatch):
     """--deterministic puts XLA's deterministic-ops flag into XLA_FLAGS (once) while the
     backends have not started; in this process they have, so the benchmark refuses it by
@@ -541,6 +567,117 @@ def test_line_search_descent_stays_and_shrinks_when_no_step_lowers():
     assert trace.best == [loss0, loss0]
     np.testing.assert_allclose([np.linalg.norm(a[0] - x0[0]) for a in ev.asked],
                                [0.5, 0.5 / 3.0], rtol=1e-12)
+
+
+class _Function(_Quadratic):
+    """`_Quadratic`'s stand-in with another loss: f(flat (n, P)) -> (n,)."""
+
+    def __init__(self, f):
+        super().__init__()
+        self.f = f
+
+    def __call__(self, flat):
+        self.asked.append(np.array(flat))
+        return {"loss": self.f(np.asarray(flat))}
+
+
+def _draws(seed, shape):
+    """The normal draws a SmoothedGradient of this seed makes on its first call."""
+    return np.random.Generator(np.random.PCG64(seed)).standard_normal(shape)
+
+
+def test_smoothed_gradient_of_a_quadratic_is_its_gradient_through_the_draws():
+    """For f = |x - c|^2, f(x + s e) - f(x - s e) = 4 s e.(x - c) exactly, so the
+    estimate is (2 / K) sum_k e_k e_k^T (x - c), the exact gradient seen through the
+    draws' sample covariance. Float64, |x - c| ~ 1 and s = 0.03: each difference loses
+    about |f| / |difference| ~ 30 ulp, so 1e-10 relative is generous."""
+    from diffcapture.search import SmoothedGradient
+
+    ev = _Quadratic()
+    lo, hi = space_box(ev.space)
+    x = np.stack([lo + 0.45 * (hi - lo), lo + 0.55 * (hi - lo)])
+    sg = SmoothedGradient(ev, sigma=0.03, pairs=5, seed=3)
+    loss, g = sg(x)
+    e = _draws(3, (2, 5, x.shape[1]))
+    expected = 2 / 5 * np.einsum("skp,skq,sq->sp", e, e, x - ev.centre)
+    np.testing.assert_allclose(g, expected, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(loss, ((x - ev.centre) ** 2).sum(1))
+    # one batch of x and its 2 K neighbours; the neighbours are x +- s e
+    assert len(ev.asked) == 1 and ev.asked[0].shape == (2 * 11, x.shape[1])
+    np.testing.assert_allclose(ev.asked[0][1:6] - x[0], 0.03 * e[0], rtol=0, atol=1e-14)
+    assert sg.evaluations_per_point == 11
+    # the next call draws afresh
+    sg(x)
+    assert not np.array_equal(ev.asked[1][1:6] - x[0], ev.asked[0][1:6] - x[0])
+
+
+def test_smoothed_gradient_sees_a_jump_that_the_pathwise_gradient_misses():
+    """f = 1 where x_0 > t, 0 elsewhere: its pathwise gradient is 0 everywhere but the
+    smoothed objective Phi((x_0 - t) / s) has slope phi(0.5) / s at x_0 = t - s / 2. The
+    estimate is unbiased; with 4 000 pairs it lies within 5 standard errors (from the
+    pairs' own spread) of that slope, and of 0 in the other coordinates."""
+    from diffcapture.search import SmoothedGradient
+
+    sigma, pairs = 0.05, 4000
+    base = _Quadratic()
+    lo, hi = space_box(base.space)
+    x = lo + 0.5 * (hi - lo)
+    t = x[0] + sigma / 2
+    ev = _Function(lambda flat: (flat[:, 0] > t).astype(float))
+    _, g = SmoothedGradient(ev, sigma, pairs, seed=1)(x[None])
+    e = _draws(1, (1, pairs, x.size))[0]
+    f = (ev.asked[0][:, 0] > t).astype(float)
+    terms = (f[1:1 + pairs] - f[1 + pairs:])[:, None] * e / (2 * sigma)
+    se = terms.std(0, ddof=1) / np.sqrt(pairs)
+    slope = np.exp(-0.5 * 0.5 ** 2) / np.sqrt(2 * np.pi) / sigma
+    assert abs(g[0, 0] - slope) <= 5 * se[0]
+    assert np.all(np.abs(g[0, 1:]) <= 5 * se[1:])
+    assert g[0, 0] > 0.5 * slope  # and not by luck: 5 se is a small part of the slope
+    assert 5 * se[0] < 0.2 * slope
+
+
+def test_smoothed_gradient_drops_the_pairs_with_a_non_finite_loss():
+    """A pair with an infinite loss at either end adds nothing and is not counted; with
+    none left the estimate is NaN (unusable for the line search), the loss still given."""
+    from diffcapture.search import SmoothedGradient
+
+    base = _Quadratic()
+    lo, hi = space_box(base.space)
+    x = lo + 0.5 * (hi - lo)
+    sigma, pairs = 0.03, 8
+    wall = x[1] + 0.5 * sigma
+    quad = lambda flat: ((flat - base.centre) ** 2).sum(1)  # noqa: E731
+    ev = _Function(lambda flat: np.where(flat[:, 1] > wall, np.inf, quad(flat)))
+    loss, g = SmoothedGradient(ev, sigma, pairs, seed=4)(x[None])
+    e = _draws(4, (1, pairs, x.size))[0]
+    keep = np.abs(e[:, 1]) <= 0.5  # both ends below the wall
+    assert 0 < keep.sum() < pairs
+    d = quad(x + sigma * e[keep]) - quad(x - sigma * e[keep])
+    np.testing.assert_allclose(g[0], d @ e[keep] / (2 * sigma * keep.sum()),
+                               rtol=1e-10, atol=1e-12)
+    ev_inf = _Function(lambda flat: np.full(len(flat), np.inf))
+    loss, g = SmoothedGradient(ev_inf, sigma, pairs)(x[None])
+    assert np.all(np.isnan(g)) and loss[0] == np.inf
+    for bad in (dict(sigma=0.0, pairs=2), dict(sigma=0.1, pairs=0),
+                dict(sigma=float("nan"), pairs=2), dict(sigma=0.1, pairs=1.5)):
+        with pytest.raises(ValueError, match="sigma"):
+            SmoothedGradient(base, **bad)
+
+
+def test_line_search_descent_on_a_smoothed_gradient_descends_and_counts_its_cost():
+    from diffcapture.search import SmoothedGradient, line_search_descent
+
+    ev = _Quadratic()
+    lo, hi = space_box(ev.space)
+    x0 = (lo + 0.3 * (hi - lo))[None]
+    sg = SmoothedGradient(ev, sigma=0.05, pairs=4, seed=0)
+    trace = line_search_descent(ev, sg, x0, budget_s=3.0, steps=(0.1, 0.3),
+                                gradient_evaluations=sg.evaluations_per_point,
+                                clock=_ticking_clock())
+    # each step: 1 start x 2 states x (9 gradient evaluations + 2 step sizes)
+    assert trace.rollouts == [22, 44, 66]
+    loss0 = float(((x0 - ev.centre) ** 2).sum())
+    assert trace.best[-1] < trace.best[0] <= loss0
 
 
 def test_gain_box_overrides_one_range_and_refuses_bad_ones():
