@@ -16,7 +16,9 @@ and the objective falls, a gradient step of that size pays; where the objective 
 every h the benchmark's Adam steps cannot improve on the set, whatever the budget.
 --descend N then takes N steps of `diffcapture.line_search_descent` from the set (the
 step sizes of --descend-steps tried along the gradient in one batch) and writes their
-trace.
+trace; with --smoothed SIGMA:PAIRS the descent follows `diffcapture.SmoothedGradient`
+(the gradient of the objective smoothed by a Gaussian of SIGMA, from PAIRS antithetic
+pairs of forward evaluations) instead of the forward-mode one.
 """
 
 from __future__ import annotations
@@ -47,6 +49,10 @@ def _args(argv=None):
                     help="then N steps of `line_search_descent` from the set")
     ap.add_argument("--descend-steps", default="0.01,0.03,0.1",
                     help="the line search's step sizes (log-gain units)")
+    ap.add_argument("--smoothed", default=None, metavar="SIGMA:PAIRS",
+                    help="the descent along the Gaussian-smoothed gradient (sigma in "
+                         "log-gain units, antithetic pairs) instead of the autodiff one")
+    ap.add_argument("--seed", type=int, default=0, help="the smoothed gradient's draws")
     ap.add_argument("--float64", action="store_true")
     ap.add_argument("--out", default="runs/gradient_probe.json")
     args = ap.parse_args(argv)
@@ -65,6 +71,16 @@ def _args(argv=None):
     args.descend_values = step_sizes("--descend-steps", args.descend_steps)
     if args.descend < 0:
         ap.exit(2, f"--descend: {args.descend!r} is out of range: allowed an integer >= 0\n")
+    args.smoothing = None
+    if args.smoothed is not None:
+        sigma, _, pairs = args.smoothed.partition(":")
+        try:
+            args.smoothing = (float(sigma), int(pairs))
+        except ValueError:
+            args.smoothing = (0.0, 0)
+        if not (0 < args.smoothing[0] < 1e3 and args.smoothing[1] >= 1):
+            ap.exit(2, f"--smoothed: {args.smoothed!r} is out of range: allowed SIGMA:PAIRS, "
+                       "a number > 0 (log-gain units) and an integer >= 1\n")
     return args
 
 
@@ -72,9 +88,10 @@ def main(argv=None) -> dict:
     args = _args(argv)
     if args.float64:
         os.environ["JAX_ENABLE_X64"] = "1"
-    from diffcapture import (PopulationEvaluator, Scenario, SEARCH_SPACES, TuneOptions,
-                             Tuner, build_model, line_search_descent, objective_states,
-                             run_environment, search_space, tuner_gradient)
+    from diffcapture import (PopulationEvaluator, Scenario, SEARCH_SPACES, SmoothedGradient,
+                             TuneOptions, Tuner, build_model, line_search_descent,
+                             objective_states, run_environment, search_space,
+                             tuner_gradient)
 
     run = json.loads(Path(args.result).read_text())
     entries = [e for e in run["methods"] if e["method"] == args.method
@@ -135,9 +152,18 @@ def main(argv=None) -> dict:
            "wall_s": {"gradient_with_compile": grad_s, "probe_with_compile": probe_s}}
     if args.descend:
         t0 = time.perf_counter()
-        tr = line_search_descent(ev, gradient, x0[None], float("inf"),
-                                 steps=args.descend_values, max_steps=args.descend)
-        out["descent"] = {"steps": list(args.descend_values), "best": tr.best,
+        along = (gradient if args.smoothing is None else
+                 SmoothedGradient(ev, *args.smoothing, seed=args.seed))
+        tr = line_search_descent(ev, along, x0[None], float("inf"),
+                                 steps=args.descend_values, max_steps=args.descend,
+                                 gradient_evaluations=getattr(
+                                     along, "evaluations_per_point", 1))
+        out["descent"] = {"steps": list(args.descend_values),
+                          "gradient": ("forward-mode autodiff" if args.smoothing is None
+                                       else {"smoothed_sigma": args.smoothing[0],
+                                             "pairs": args.smoothing[1],
+                                             "seed": args.seed}),
+                          "best": tr.best,
                           "wall_s": tr.wall_s, "rollouts": tr.rollouts,
                           "best_params": tr.best_params.tolist(),
                           "wall_s_with_compile": time.perf_counter() - t0}

@@ -381,6 +381,17 @@ def test_benchmark_gradient_with_a_line_search(tmp_path):
     np.testing.assert_allclose(at["tuner"], at["evaluator"], rtol=1e-9)
     assert len(out["gradient"]) == 6 and out["gradient_norm"] > 0
     assert out["descent"]["best"][0] <= at["evaluator"] * (1 + 1e-9)
+    assert out["descent"]["gradient"] == "forward-mode autodiff"
+    # the same descent along the smoothed gradient, its draws' cost counted
+    out = gradient_probe.main([str(next(tmp_path.glob("robust_tuning-*.json"))),
+                               "--method", "gradient", "--duration", str(TINY),
+                               "--steps", "0.001", "--descend", "1", "--smoothed", "0.03:2",
+                               "--out", str(tmp_path / "probe-smoothed.json")])
+    assert out["descent"]["gradient"] == {"smoothed_sigma": 0.03, "pairs": 2, "seed": 0}
+    assert out["descent"]["rollouts"] == [1 * (5 + 3)]  # 1 set x 1 state x (5 + 3 steps)
+    assert out["descent"]["best"][0] <= out["loss_at_set"]["evaluator"] * (1 + 1e-9)
+    with pytest.raises(SystemExit):
+        gradient_probe.main(["x.json", "--smoothed", "0.03"])
 
 
 def test_benchmark_smoothed_gradient_runs_on_the_cells_objective(tmp_path, capsys):
