@@ -538,7 +538,7 @@ def _ticking_clock():
 
 
 def test_line_search_descent_takes_the_largest_step_that_lowers_and_counts():
-    from diffcapture.search import line_search_descent
+    from diffcapture.descent import line_search_descent
 
     ev = _Quadratic()
     lo, hi = space_box(ev.space)
@@ -566,7 +566,7 @@ def test_line_search_descent_takes_the_largest_step_that_lowers_and_counts():
 def test_line_search_descent_stays_and_shrinks_when_no_step_lowers():
     """A gradient that points uphill (the sign flipped): no candidate is better, so the
     point stays where it is and its step sizes shrink by `shrink` each step."""
-    from diffcapture.search import line_search_descent
+    from diffcapture.descent import line_search_descent
 
     ev = _Quadratic()
     lo, hi = space_box(ev.space)
@@ -602,7 +602,7 @@ def test_smoothed_gradient_of_a_quadratic_is_its_gradient_through_the_draws():
     estimate is (2 / K) sum_k e_k e_k^T (x - c), the exact gradient seen through the
     draws' sample covariance. Float64, |x - c| ~ 1 and s = 0.03: each difference loses
     about |f| / |difference| ~ 30 ulp, so 1e-10 relative is generous."""
-    from diffcapture.search import SmoothedGradient
+    from diffcapture.descent import SmoothedGradient
 
     ev = _Quadratic()
     lo, hi = space_box(ev.space)
@@ -627,7 +627,7 @@ def test_smoothed_gradient_sees_a_jump_that_the_pathwise_gradient_misses():
     smoothed objective Phi((x_0 - t) / s) has slope phi(0.5) / s at x_0 = t - s / 2. The
     estimate is unbiased; with 4 000 pairs it lies within 5 standard errors (from the
     pairs' own spread) of that slope, and of 0 in the other coordinates."""
-    from diffcapture.search import SmoothedGradient
+    from diffcapture.descent import SmoothedGradient
 
     sigma, pairs = 0.05, 4000
     base = _Quadratic()
@@ -650,7 +650,7 @@ def test_smoothed_gradient_sees_a_jump_that_the_pathwise_gradient_misses():
 def test_smoothed_gradient_drops_the_pairs_with_a_non_finite_loss():
     """A pair with an infinite loss at either end adds nothing and is not counted; with
     none left the estimate is NaN (unusable for the line search), the loss still given."""
-    from diffcapture.search import SmoothedGradient
+    from diffcapture.descent import SmoothedGradient
 
     base = _Quadratic()
     lo, hi = space_box(base.space)
@@ -676,7 +676,7 @@ def test_smoothed_gradient_drops_the_pairs_with_a_non_finite_loss():
 
 
 def test_line_search_descent_on_a_smoothed_gradient_descends_and_counts_its_cost():
-    from diffcapture.search import SmoothedGradient, line_search_descent
+    from diffcapture.descent import SmoothedGradient, line_search_descent
 
     ev = _Quadratic()
     lo, hi = space_box(ev.space)

@@ -1,0 +1,138 @@
+"""Descents on the searches' batched evaluator: steepest descent with a batched line
+search (`line_search_descent`) along either the Tuner's forward-mode gradient
+(`tuner_gradient`) or the gradient of the Gaussian-smoothed objective estimated from
+forward evaluations alone (`SmoothedGradient`). The gradient and hybrid methods of
+`benchmarks/robust_tuning.py` and `experiments/gradient_probe.py` run on these; the
+derivative-free searches are in `search`.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import jax
+import numpy as np
+
+from diffcapture.conditions import TargetInitialState
+from diffcapture.search import PopulationEvaluator, SearchTrace, run_to_budget
+from diffcapture.search_box import gains_of, space_box
+
+
+def tuner_gradient(tuner, evaluate: PopulationEvaluator, ics: TargetInitialState
+                   ) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """The Tuner's objective and gradient on flat log gains (S, P) of `evaluate`'s space:
+    flat -> (loss (S,), grad (S, P)), the gradient flattened in `space.names` order, for
+    `line_search_descent` and for comparing gradients on the host."""
+    def gradient(flat):
+        m = tuner.evaluate(gains_of(evaluate.space, flat, evaluate.fixed), ics)
+        return (np.asarray(m["loss"], float),
+                np.asarray(tuner.space.flatten(jax.device_get(m["grads"])), float))
+
+    return gradient
+
+
+class SmoothedGradient:
+    """The gradient of the objective smoothed by a Gaussian of `sigma` (log-gain units) on
+    flat log gains, estimated from forward evaluations alone: at each point x of (S, P),
+    with `pairs` antithetic draws e_k ~ N(0, I),
+
+        g(x) = sum_k (f(x + sigma e_k) - f(x - sigma e_k)) e_k / (2 sigma K),
+
+    K the pairs whose two losses are finite (a diverged or non-finite one drops its pair;
+    with none left the gradient is NaN, which `line_search_descent` treats as unusable).
+    x and its 2 `pairs` neighbours go through `evaluate` in one batch; neighbours that leave
+    `space_box(space, box)` are clipped to it, which biases the estimate at the box's
+    faces. The draws come from numpy's PCG64 keyed by `seed` and advance with each call,
+    so a seed repeats the sequence.
+
+    Why: the 60 s capture's objective is only piecewise smooth. Its pathwise (autodiff)
+    gradient is exact but holds over less than 1e-5 in log-gain units, while the
+    objective's useful trend shows at steps of about 0.01-0.05 (README, "Why Adam's steps
+    ... fail"). Smoothing at that scale gives the trend's direction, the jumps included,
+    and needs no differentiable objective, so it also works with the `cells` aggregate
+    and the clip. `evaluations_per_point` (1 + 2 `pairs`) is what one call costs a point,
+    for the rollout count of `line_search_descent`."""
+
+    def __init__(self, evaluate: PopulationEvaluator, sigma: float, pairs: int,
+                 seed: int = 0, box=None):
+        if not (math.isfinite(sigma) and sigma > 0) or int(pairs) != pairs or pairs < 1:
+            raise ValueError(f"smoothed gradient sigma {sigma!r} / pairs {pairs!r}: allowed "
+                             "sigma > 0 (log-gain units) and an integer pairs >= 1")
+        self.evaluate, self.sigma, self.pairs = evaluate, float(sigma), int(pairs)
+        self.lo, self.hi = space_box(evaluate.space, box)
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        self.evaluations_per_point = 1 + 2 * self.pairs
+
+    def __call__(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """flat (S, P) -> (loss (S,), estimated gradient (S, P))."""
+        x = np.asarray(flat, float)
+        S, P = x.shape
+        e = self.rng.standard_normal((S, self.pairs, P))
+        pts = np.concatenate([x[:, None, :], np.clip(x[:, None, :] + self.sigma * e,
+                                                     self.lo, self.hi),
+                              np.clip(x[:, None, :] - self.sigma * e, self.lo, self.hi)],
+                             axis=1)
+        f = np.asarray(self.evaluate(pts.reshape(-1, P))["loss"], float).reshape(S, -1)
+        f0, fp, fm = f[:, 0], f[:, 1:1 + self.pairs], f[:, 1 + self.pairs:]
+        ok = np.isfinite(fp) & np.isfinite(fm)
+        diff = np.where(ok, fp, 0.0) - np.where(ok, fm, 0.0)  # inf - inf never formed
+        used = ok.sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            g = np.einsum("sk,skp->sp", diff, e) / (2 * self.sigma * used[:, None])
+        return f0, np.where(used[:, None] > 0, g, np.nan)
+
+
+def line_search_descent(evaluate: PopulationEvaluator,
+                        gradient: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                        starts: np.ndarray, budget_s: float,
+                        steps: tuple[float, ...] = (0.01, 0.03, 0.1), shrink: float = 3.0,
+                        trace: SearchTrace | None = None, box=None,
+                        gradient_evaluations: int = 1, **kw) -> SearchTrace:
+    """Steepest descent with a batched line search, from flat starts (S, P), until the
+    budget. Each step takes the objective and its gradient at the S points
+    (`gradient(flat) -> (loss (S,), grad (S, P))`, e.g. the Tuner's forward mode), then
+    evaluates x - h * scale * g / |g| for every h of `steps` (log-gain units, clipped to
+    `space_box` of `box`) at all S points in one batched forward evaluation. A point moves to its
+    best candidate if that is lower than where it is, else its scale shrinks by
+    `shrink`.
+
+    Why not a fixed step (Adam): the objective of a 60 s capture is only piecewise
+    smooth. At a set CMA-ES found, its exact gradient held over less than 1e-5 along -g,
+    and the objective fell only between steps of about 0.01 and 0.05 (README, "Why Adam's
+    steps ... fail"). The gradient gives a direction; the batch tries several step sizes
+    along it for the cost of one forward evaluation. `gradient_evaluations` is what one
+    gradient call costs a point in rollouts of every objective state (1 for the Tuner's
+    forward mode, `SmoothedGradient.evaluations_per_point` for that estimate), for the
+    trace's rollout count. `trace` continues an earlier
+    search's trace (a hybrid's first phase); pass its last wall time and rollouts as
+    `offset_s` and `offset_rollouts`."""
+    if not steps or min(steps) <= 0 or not shrink > 1:
+        raise ValueError(f"steps {steps!r} / shrink {shrink!r}: allowed steps > 0 and "
+                         "shrink > 1")
+    lo, hi = space_box(evaluate.space, box)
+    x = np.array(starts, float)
+    h = np.asarray(steps, float)
+    scale = np.ones(len(x))
+    trace = trace or SearchTrace("gradient + line search")
+
+    def step(k):
+        loss, g = gradient(x)
+        loss, g = np.asarray(loss, float), np.asarray(g, float)
+        norm = np.linalg.norm(g, axis=1, keepdims=True)
+        usable = np.isfinite(norm) & (norm > 0) & np.isfinite(loss)[:, None]
+        d = np.where(usable, -g / np.where(usable, norm, 1.0), 0.0)
+        cand = np.clip(x[:, None, :] + (h[None, :, None] * scale[:, None, None])
+                       * d[:, None, :], lo, hi)
+        cl = evaluate(cand.reshape(-1, x.shape[1]))["loss"].reshape(len(x), len(h))
+        best = np.argmin(cl, axis=1)
+        best_loss = cl[np.arange(len(x)), best]
+        better = best_loss < np.where(np.isfinite(loss), loss, np.inf)
+        here = x.copy()
+        x[better] = cand[better, best[better]]
+        scale[~better] /= shrink
+        n = len(x) * evaluate.n_ics * (gradient_evaluations + len(h))
+        return (n, np.concatenate([loss, cl.ravel()]),
+                np.concatenate([here, cand.reshape(-1, x.shape[1])]))
+
+    return run_to_budget(step, budget_s, trace, **kw)
