@@ -151,13 +151,11 @@ def _args(argv=None):
                                   if args.line_search else None)
     except ValueError:
         args.line_search_steps = ()
-    args.smoothing = None
-    if args.smoothed is not None:
-        sigma, _, pairs = args.smoothed.partition(":")
-        try:
-            args.smoothing = (float(sigma), int(pairs))
-        except ValueError:
-            args.smoothing = ()
+    from diffcapture import parse_smoothing  # free of JAX
+    try:
+        args.smoothing = parse_smoothing(args.smoothed)
+    except ValueError as e:
+        ap.exit(2, f"{e}\n")
     checks = [("--line-search", args.line_search_steps is None
                or (args.line_search_steps and min(args.line_search_steps) > 0),
                "comma-separated numbers > 0"),
@@ -166,10 +164,6 @@ def _args(argv=None):
               ("--population", args.population >= 2, "an integer >= 2"),
               ("--starts", args.starts >= 1, "an integer >= 1"),
               ("--mc-samples", args.mc_samples >= 0, "an integer >= 0"),
-              ("--smoothed", args.smoothing is None or (
-                  len(args.smoothing) == 2 and 0 < args.smoothing[0] < 1e3
-                  and args.smoothing[1] >= 1),
-               "SIGMA:PAIRS, a number > 0 (log-gain units) and an integer >= 1"),
               ("--smoothed", args.smoothing is None or bool(args.line_search_steps),
                "only with --line-search (the smoothed gradient gives the line search "
                "its direction)"),

@@ -71,16 +71,11 @@ def _args(argv=None):
     args.descend_values = step_sizes("--descend-steps", args.descend_steps)
     if args.descend < 0:
         ap.exit(2, f"--descend: {args.descend!r} is out of range: allowed an integer >= 0\n")
-    args.smoothing = None
-    if args.smoothed is not None:
-        sigma, _, pairs = args.smoothed.partition(":")
-        try:
-            args.smoothing = (float(sigma), int(pairs))
-        except ValueError:
-            args.smoothing = (0.0, 0)
-        if not (0 < args.smoothing[0] < 1e3 and args.smoothing[1] >= 1):
-            ap.exit(2, f"--smoothed: {args.smoothed!r} is out of range: allowed SIGMA:PAIRS, "
-                       "a number > 0 (log-gain units) and an integer >= 1\n")
+    from diffcapture import parse_smoothing  # free of JAX
+    try:
+        args.smoothing = parse_smoothing(args.smoothed)
+    except ValueError as e:
+        ap.exit(2, f"{e}\n")
     return args
 
 

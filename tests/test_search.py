@@ -675,6 +675,15 @@ def test_smoothed_gradient_drops_the_pairs_with_a_non_finite_loss():
             SmoothedGradient(base, **bad)
 
 
+@pytest.mark.parametrize("text", ["0.03", "0:4", "-1:4", "0.03:0", "0.03:1.5", "a:b", "nan:4"])
+def test_parse_smoothing_refuses_what_is_not_sigma_pairs(text):
+    from diffcapture.tune_options import parse_smoothing
+
+    assert parse_smoothing("0.03:4") == (0.03, 4) and parse_smoothing(None) is None
+    with pytest.raises(ValueError, match="--smoothed: .* allowed SIGMA:PAIRS"):
+        parse_smoothing(text)
+
+
 def test_line_search_descent_on_a_smoothed_gradient_descends_and_counts_its_cost():
     from diffcapture.descent import SmoothedGradient, line_search_descent
 

@@ -69,6 +69,7 @@ _PUBLIC = {
     "cells_objective": "search", "AGGREGATES": "search",
     "objective_states": "search", "line_search_descent": "descent",
     "tuner_gradient": "descent", "SmoothedGradient": "descent",
+    "parse_smoothing": "tune_options",
     "gain_box": "search_box", "parse_box": "search_box",
     "start_params": "search_box", "flat_params": "search_box",
     "plot_search_traces": "plots.search",

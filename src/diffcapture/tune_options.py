@@ -1,5 +1,6 @@
-"""How a tuning run searches: the options of `diffcapture tune`. Free of JAX, so that the
-command line can show their defaults without importing it."""
+"""How a tuning run searches: the options of `diffcapture tune`, and the smoothing of the
+line-search descents (`parse_smoothing`). Free of JAX, so that the command line can show
+their defaults and refuse bad values without importing it."""
 
 from __future__ import annotations
 
@@ -76,3 +77,22 @@ class TuneOptions:
                      "chunk_steps", "an integer >= 1", self.chunk_steps)
         require(self.gradient in GRADIENT_MODES, "gradient", " or ".join(GRADIENT_MODES),
                  self.gradient)
+
+
+def parse_smoothing(text: str | None) -> tuple[float, int] | None:
+    """"SIGMA:PAIRS" (as `--smoothed` takes it, e.g. "0.03:4") as (sigma, pairs) for
+    `descent.SmoothedGradient`, None for None (no smoothing); anything else raises
+    ValueError saying what is allowed.
+    Here, free of JAX, so that a script can refuse a bad value before JAX starts (and
+    before it reads JAX_ENABLE_X64 or XLA_FLAGS)."""
+    if text is None:
+        return None
+    sigma, _, pairs = str(text).partition(":")
+    try:
+        value = (float(sigma), int(pairs))
+    except ValueError:
+        value = (math.nan, 0)
+    if not (0 < value[0] < 1e3 and value[1] >= 1):
+        raise ValueError(f"--smoothed: {text!r} is out of range: allowed SIGMA:PAIRS, a "
+                         "number > 0 (log-gain units) and an integer >= 1")
+    return value
