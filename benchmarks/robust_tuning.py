@@ -200,9 +200,7 @@ def gradient_trace(tuner, ev, params: np.ndarray, ics, budget_s: float, method: 
         gradient = (tuner_gradient(tuner, ev, ics) if smoothing is None else
                     SmoothedGradient(ev, *smoothing, seed=seed, box=box))
         return line_search_descent(ev, gradient, params, budget_s, steps=line_search,
-                                   box=box, trace=trace, offset_s=t0, offset_rollouts=r0,
-                                   gradient_evaluations=getattr(
-                                       gradient, "evaluations_per_point", 1))
+                                   box=box, trace=trace, offset_s=t0, offset_rollouts=r0)
     res = tuner.run(gains_of(ev.space, params, ev.fixed), ics, budget_s=budget_s - t0)
     h = res.history
     elapsed = t0

@@ -150,9 +150,7 @@ def main(argv=None) -> dict:
         along = (gradient if args.smoothing is None else
                  SmoothedGradient(ev, *args.smoothing, seed=args.seed))
         tr = line_search_descent(ev, along, x0[None], float("inf"),
-                                 steps=args.descend_values, max_steps=args.descend,
-                                 gradient_evaluations=getattr(
-                                     along, "evaluations_per_point", 1))
+                                 steps=args.descend_values, max_steps=args.descend)
         out["descent"] = {"steps": list(args.descend_values),
                           "gradient": ("forward-mode autodiff" if args.smoothing is None
                                        else {"smoothed_sigma": args.smoothing[0],

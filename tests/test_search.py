@@ -692,7 +692,6 @@ def test_line_search_descent_on_a_smoothed_gradient_descends_and_counts_its_cost
     x0 = (lo + 0.3 * (hi - lo))[None]
     sg = SmoothedGradient(ev, sigma=0.05, pairs=4, seed=0)
     trace = line_search_descent(ev, sg, x0, budget_s=3.0, steps=(0.1, 0.3),
-                                gradient_evaluations=sg.evaluations_per_point,
                                 clock=_ticking_clock())
     # each step: 1 start x 2 states x (9 gradient evaluations + 2 step sizes)
     assert trace.rollouts == [22, 44, 66]

@@ -51,8 +51,8 @@ class SmoothedGradient:
     objective's useful trend shows at steps of about 0.01-0.05 (README, "Why Adam's steps
     ... fail"). Smoothing at that scale gives the trend's direction, the jumps included,
     and needs no differentiable objective, so it also works with the `cells` aggregate
-    and the clip. `evaluations_per_point` (1 + 2 `pairs`) is what one call costs a point,
-    for the rollout count of `line_search_descent`."""
+    and the clip. `evaluations_per_point` (1 + 2 `pairs`) is what one call costs a point;
+    `line_search_descent` reads it for its rollout count."""
 
     def __init__(self, evaluate: PopulationEvaluator, sigma: float, pairs: int,
                  seed: int = 0, box=None):
@@ -87,8 +87,7 @@ def line_search_descent(evaluate: PopulationEvaluator,
                         gradient: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
                         starts: np.ndarray, budget_s: float,
                         steps: tuple[float, ...] = (0.01, 0.03, 0.1), shrink: float = 3.0,
-                        trace: SearchTrace | None = None, box=None,
-                        gradient_evaluations: int = 1, **kw) -> SearchTrace:
+                        trace: SearchTrace | None = None, box=None, **kw) -> SearchTrace:
     """Steepest descent with a batched line search, from flat starts (S, P), until the
     budget. Each step takes the objective and its gradient at the S points
     (`gradient(flat) -> (loss (S,), grad (S, P))`, e.g. the Tuner's forward mode), then
@@ -101,10 +100,10 @@ def line_search_descent(evaluate: PopulationEvaluator,
     smooth. At a set CMA-ES found, its exact gradient held over less than 1e-5 along -g,
     and the objective fell only between steps of about 0.01 and 0.05 (README, "Why Adam's
     steps ... fail"). The gradient gives a direction; the batch tries several step sizes
-    along it for the cost of one forward evaluation. `gradient_evaluations` is what one
-    gradient call costs a point in rollouts of every objective state (1 for the Tuner's
-    forward mode, `SmoothedGradient.evaluations_per_point` for that estimate), for the
-    trace's rollout count. `trace` continues an earlier
+    along it for the cost of one forward evaluation. What one gradient call costs a point,
+    in rollouts of every objective state, is the gradient's `evaluations_per_point` if it
+    has one (`SmoothedGradient`), else 1 (the Tuner's forward mode), for the trace's
+    rollout count. `trace` continues an earlier
     search's trace (a hybrid's first phase); pass its last wall time and rollouts as
     `offset_s` and `offset_rollouts`."""
     if not steps or min(steps) <= 0 or not shrink > 1:
@@ -115,6 +114,7 @@ def line_search_descent(evaluate: PopulationEvaluator,
     h = np.asarray(steps, float)
     scale = np.ones(len(x))
     trace = trace or SearchTrace("gradient + line search")
+    gradient_evaluations = getattr(gradient, "evaluations_per_point", 1)
 
     def step(k):
         loss, g = gradient(x)
