@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import subprocess
 import sys
@@ -24,7 +23,7 @@ import pytest
 from diffcapture import cli
 from diffcapture.batch import CPU_CALL_WIDTH, ChunkLayout, run_batch, sweep_key
 from diffcapture.conditions import repeated_nominal
-from diffcapture.gains_io import GAIN_COLUMNS, gains_batch
+from diffcapture.gains_io import gains_batch
 from diffcapture.grids import table2_grid
 from diffcapture.outputs import MANIFEST_NAME
 from diffcapture.scenario import Scenario

@@ -699,6 +699,31 @@ def test_line_search_descent_on_a_smoothed_gradient_descends_and_counts_its_cost
     assert trace.best[-1] < trace.best[0] <= loss0
 
 
+def test_line_search_descent_counts_a_better_neighbour_but_moves_along_the_line():
+    """From far off the quadratic's centre, with neighbours 0.5 away and a line search
+    of 1e-6 steps, some neighbour beats every line candidate: the trace's best is that
+    neighbour (its loss and its point), while the start itself moves only 1e-6."""
+    from diffcapture.descent import SmoothedGradient, line_search_descent
+
+    ev = _Quadratic()
+    lo, hi = space_box(ev.space)
+    x0 = lo + 0.3 * (hi - lo)
+    sg = SmoothedGradient(ev, sigma=0.5, pairs=4, seed=2)
+    trace = line_search_descent(ev, sg, x0[None], budget_s=2.5, steps=(1e-6,),
+                                clock=_ticking_clock())
+    assert len(trace.best) == 2
+    neighbours, candidates = ev.asked[0][1:], ev.asked[1]
+    quad = lambda flat: ((flat - ev.centre) ** 2).sum(1)  # noqa: E731
+    best_near = int(np.argmin(quad(neighbours)))
+    assert quad(neighbours)[best_near] < quad(candidates).min() < quad(x0[None])[0]
+    assert trace.best[0] == quad(neighbours)[best_near]
+    everything = np.concatenate(ev.asked)  # both steps' points, neighbours and lines
+    assert trace.best[1] == quad(everything).min()
+    np.testing.assert_array_equal(trace.best_params, everything[np.argmin(quad(everything))])
+    np.testing.assert_array_equal(sg.neighbours[0], ev.asked[2][1:])  # the last call's
+    assert np.linalg.norm(ev.asked[2][0] - x0) <= 1e-6 * (1 + 1e-9)  # moved along -g only
+
+
 def test_gain_box_overrides_one_range_and_refuses_bad_ones():
     from diffcapture.search_box import GAIN_BOX, gain_box, parse_box
 

@@ -44,7 +44,9 @@ class SmoothedGradient:
     x and its 2 `pairs` neighbours go through `evaluate` in one batch; neighbours that leave
     `space_box(space, box)` are clipped to it, which biases the estimate at the box's
     faces. The draws come from numpy's PCG64 keyed by `seed` and advance with each call,
-    so a seed repeats the sequence.
+    so a seed repeats the sequence. After each call `neighbours` holds the points it
+    evaluated around x and their losses ((S 2 pairs, P), (S 2 pairs,)), so that a descent
+    can count a neighbour that happened to be better than x among what its search found.
 
     Why: the 60 s capture's objective is only piecewise smooth. Its pathwise (autodiff)
     gradient is exact but holds over less than 1e-5 in log-gain units, while the
@@ -63,6 +65,7 @@ class SmoothedGradient:
         self.lo, self.hi = space_box(evaluate.space, box)
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self.evaluations_per_point = 1 + 2 * self.pairs
+        self.neighbours = (np.empty((0, len(self.lo))), np.empty(0))
 
     def __call__(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """flat (S, P) -> (loss (S,), estimated gradient (S, P))."""
@@ -74,6 +77,7 @@ class SmoothedGradient:
                               np.clip(x[:, None, :] - self.sigma * e, self.lo, self.hi)],
                              axis=1)
         f = np.asarray(self.evaluate(pts.reshape(-1, P))["loss"], float).reshape(S, -1)
+        self.neighbours = (pts[:, 1:].reshape(-1, P), f[:, 1:].ravel())
         f0, fp, fm = f[:, 0], f[:, 1:1 + self.pairs], f[:, 1 + self.pairs:]
         ok = np.isfinite(fp) & np.isfinite(fm)
         diff = np.where(ok, fp, 0.0) - np.where(ok, fm, 0.0)  # inf - inf never formed
@@ -103,7 +107,9 @@ def line_search_descent(evaluate: PopulationEvaluator,
     along it for the cost of one forward evaluation. What one gradient call costs a point,
     in rollouts of every objective state, is the gradient's `evaluations_per_point` if it
     has one (`SmoothedGradient`), else 1 (the Tuner's forward mode), for the trace's
-    rollout count. `trace` continues an earlier
+    rollout count. The gradient's `neighbours` (points and losses it evaluated besides x,
+    if it has them) go into the trace with the candidates: a better neighbour counts as
+    found, but the point still moves only along the line. `trace` continues an earlier
     search's trace (a hybrid's first phase); pass its last wall time and rollouts as
     `offset_s` and `offset_rollouts`."""
     if not steps or min(steps) <= 0 or not shrink > 1:
@@ -132,7 +138,8 @@ def line_search_descent(evaluate: PopulationEvaluator,
         x[better] = cand[better, best[better]]
         scale[~better] /= shrink
         n = len(x) * evaluate.n_ics * (gradient_evaluations + len(h))
-        return (n, np.concatenate([loss, cl.ravel()]),
-                np.concatenate([here, cand.reshape(-1, x.shape[1])]))
+        near, near_loss = getattr(gradient, "neighbours", (here[:0], loss[:0]))
+        return (n, np.concatenate([loss, cl.ravel(), near_loss]),
+                np.concatenate([here, cand.reshape(-1, x.shape[1]), near]))
 
     return run_to_budget(step, budget_s, trace, **kw)
