@@ -50,6 +50,9 @@ Methods (--methods), each stopped at --budget-s seconds of wall time after compi
   method's own continuation is read off one figure. On a GPU without --deterministic
   sums may run in a different order each time, and a 60 s capture amplifies that, so
   same-seed CMA-ES runs part after their first generation (benchmarks/determinism.py).
+  There one run is one draw: --repeats N runs every method with seeds --seed to --seed +
+  N - 1 in one process, compiling once, and the JSON has an entry (with its "seed") for
+  each.
 
 Every method's best set is then judged on the 30 Table 3-layout cells with the
 actuators' physical clip over --verdict-duration seconds (default the scenario's 60 s),
@@ -143,6 +146,10 @@ def _args(argv=None):
                     help="override one scenario value after the benchmark's own (actuator "
                          "limits on), e.g. actuators.base_torque_limit=300; repeatable")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="run every method with seeds --seed, --seed + 1, ... (this many) "
+                         "in one process, sharing the compilation: several draws of each "
+                         "search where one draw is not a measurement (a GPU)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
@@ -163,6 +170,7 @@ def _args(argv=None):
               ("--alpha", 0 < args.alpha <= 1, "0 < alpha <= 1"),
               ("--population", args.population >= 2, "an integer >= 2"),
               ("--starts", args.starts >= 1, "an integer >= 1"),
+              ("--repeats", args.repeats >= 1, "an integer >= 1"),
               ("--mc-samples", args.mc_samples >= 0, "an integer >= 0"),
               ("--smoothed", args.smoothing is None or bool(args.line_search_steps),
                "only with --line-search (the smoothed gradient gives the line search "
@@ -238,6 +246,12 @@ def truncation_check(bundle, options, ev, params, ics, alpha, t_d):
     return out
 
 
+def entry_name(entry: dict, repeated: bool) -> str:
+    """"space: method", and its seed where every method ran with several."""
+    name = f"{entry['space']}: {entry['method']}"
+    return f"{name}, seed {entry['seed']}" if repeated else name
+
+
 def montecarlo_success(args, scenario, entries, set_tables) -> dict | None:
     """Every method's best set and the defaults (the last of `set_tables`, one gain
     tables dict per entry and then the defaults') on the same
@@ -250,7 +264,7 @@ def montecarlo_success(args, scenario, entries, set_tables) -> dict | None:
 
     spec = load_spec(default_spec_path(), scenario)
     samples = draw_samples(spec, scenario, args.mc_samples)
-    names = [f"{e['space']}: {e['method']}" for e in entries] + ["defaults"]
+    names = [entry_name(e, args.repeats > 1) for e in entries] + ["defaults"]
     sets = list(zip(names, set_tables))
     t0 = time.perf_counter()
     mc = run_montecarlo(scenario, samples, sets, duration=args.verdict_duration)
@@ -361,15 +375,22 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         ev(random_params(space, args.population, args.seed + 999, box))
         forward_compile_s = time.perf_counter() - t0
-        starts = random_params(space, args.starts, args.seed + 1000, box)
         start = None
         if start_gains is not None:
             try:
                 start = start_params(space, start_gains, box)
             except ScenarioError as e:
                 raise SystemExit(f"--start-from {args.start_from} in {space_name}: {e}")
-            starts[0] = start
         warm = dict(box=box, start=start)
+
+        def random_starts(seed):
+            """The gradient's starts for this seed: random sets, the warm start first."""
+            starts = random_params(space, args.starts, seed + 1000, box)
+            if start is not None:
+                starts[0] = start
+            return starts
+
+        starts = random_starts(args.seed)  # for compiling, and the truncation check
         tuner, grad_iter_s = None, None
         if {"gradient", "hybrid"} & set(methods):
             t0 = time.perf_counter()
@@ -382,18 +403,20 @@ def main(argv=None) -> dict:
             if args.line_search_steps:  # and the line search's batch of candidates
                 ev(np.repeat(starts, len(args.line_search_steps), axis=0))
             grad_compile_s = time.perf_counter() - t0
-        for method in methods:
-            print(f"{space_name}: {method}, budget {args.budget_s} s", flush=True)
+        for seed, method in ((seed, m) for seed in range(args.seed, args.seed + args.repeats)
+                             for m in methods):
+            seed_starts = random_starts(seed)
+            print(f"{space_name}: {method}, seed {seed}, budget {args.budget_s} s",
+                  flush=True)
             if method == "random search":
-                tr = random_search(ev, args.budget_s, args.population, seed=args.seed,
-                                   **warm)
+                tr = random_search(ev, args.budget_s, args.population, seed=seed, **warm)
             elif method == "CMA-ES":
-                tr = cma_es(ev, args.budget_s, args.population, seed=args.seed,
+                tr = cma_es(ev, args.budget_s, args.population, seed=seed,
                             sigma=args.sigma, **warm)
             elif method == "gradient":
-                tr = gradient_trace(tuner, ev, starts, ics, args.budget_s, method,
+                tr = gradient_trace(tuner, ev, seed_starts, ics, args.budget_s, method,
                                     line_search=args.line_search_steps, box=box,
-                                    smoothing=args.smoothing, seed=args.seed)
+                                    smoothing=args.smoothing, seed=seed)
                 grad_iter_s = tr.wall_s[0]
             else:
                 # The same seed as the first phase's own run: the hybrid follows it
@@ -401,16 +424,16 @@ def main(argv=None) -> dict:
                 front = (functools.partial(cma_es, sigma=args.sigma)
                          if args.hybrid_from == "CMA-ES" else random_search)
                 pre = front(ev, args.hybrid_fraction * args.budget_s, args.population,
-                            seed=args.seed, keep_top=args.starts, **warm)
+                            seed=seed, keep_top=args.starts, **warm)
                 best = np.stack([p for _, p in pre.top])
                 if len(best) < args.starts:  # fewer draws than starts: pad with random sets
-                    best = np.concatenate([best, starts[len(best):]])
+                    best = np.concatenate([best, seed_starts[len(best):]])
                 # The gradient phase runs only if one measured iteration fits what is left.
                 left = args.budget_s - pre.wall_s[-1]
                 if grad_iter_s is None or grad_iter_s <= left:
                     tr = gradient_trace(tuner, ev, best, ics, args.budget_s, method,
                                         offset=pre, line_search=args.line_search_steps,
-                                        box=box, smoothing=args.smoothing, seed=args.seed)
+                                        box=box, smoothing=args.smoothing, seed=seed)
                 else:
                     tr = pre
                     print(f"  hybrid: {left:.1f} s left, less than one gradient iteration "
@@ -418,7 +441,7 @@ def main(argv=None) -> dict:
                           flush=True)
             compile_s = forward_compile_s + tr.compile_s + (
                 grad_compile_s if method in ("gradient", "hybrid") else 0.0)
-            entries.append({"space": space_name, "method": method,
+            entries.append({"space": space_name, "method": method, "seed": seed,
                             **({"hybrid_from": args.hybrid_from,
                                 "gradient_from_s": pre.wall_s[-1]}
                                if method == "hybrid" else {}),
@@ -478,7 +501,8 @@ def main(argv=None) -> dict:
         e["best_gains"] = gains_row(all_sets, i)
         e["montecarlo_success"] = None
         # The best set as a gains file, for `diffcapture range --gains` and `nominal`.
-        name = f"{stem}-gains/{e['space']}-{e['method'].replace(' ', '-')}.toml"
+        name = (f"{stem}-gains/{e['space']}-{e['method'].replace(' ', '-')}"
+                f"{'-seed' + str(e['seed']) if args.repeats > 1 else ''}.toml")
         (out / name).parent.mkdir(parents=True, exist_ok=True)
         (out / name).write_text(gains_toml_text(
             set_tables[i], f"robust_tuning.py: best {e['method']} set in the "
@@ -508,7 +532,8 @@ def main(argv=None) -> dict:
         # The search box every method drew or clipped in, and the warm start if any.
         "search_box": {k: list(v) for k, v in box.items()},
         "start_from": args.start_from,
-        "budget_s": args.budget_s, "methods": entries, "truncation_check": checks,
+        "budget_s": args.budget_s, "repeats": args.repeats, "methods": entries,
+        "truncation_check": checks,
         "args": vars(args)}
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
@@ -524,7 +549,7 @@ def main(argv=None) -> dict:
     for e in entries:
         mc = ("" if e["montecarlo_success"] is None
               else f", Monte Carlo {100 * e['montecarlo_success']:.1f} %")
-        print(f"{e['space']:>13} {e['method']:>14}: best {e['best_objective']:.5g} in "
+        print(f"{entry_name(e, args.repeats > 1):>28}: best {e['best_objective']:.5g} in "
               f"{e['wall_s']:.1f} s, {e['rollouts']} rollouts, Table 3 "
               f"{e['table3_pass_count']}/30{mc}")
     return result

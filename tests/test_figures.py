@@ -200,3 +200,22 @@ def test_legends_sit_outside_the_data(bundle, scenario, log, kind):
     ax = fig.get_axes()[0]
     legend = ax.get_legend().get_window_extent(renderer)
     assert legend.x0 >= ax.get_window_extent(renderer).x1  # right of the plotting area
+
+
+def test_search_traces_label_a_repeated_method_by_its_seed(tmp_path, monkeypatch):
+    """One line per entry; the seed enters a label only where a space and method ran more
+    than once."""
+    from diffcapture.plots import search
+
+    kept = []
+    monkeypatch.setattr(search.plt, "close", kept.append)
+    trace = {"wall_s": [1.0, 2.0], "best": [3.0, 2.0]}
+    entries = [{"space": "impedance", "method": "CMA-ES", "seed": s, "trace": trace}
+               for s in (0, 1)] + [{"space": "impedance", "method": "hybrid", "seed": 0,
+                                     "trace": trace}]
+    search.plot_search_traces(entries, tmp_path / "traces.png", budget_s=2.0)
+    (fig,) = kept
+    _, labels = fig.axes[0].get_legend_handles_labels()
+    assert labels == ["impedance: CMA-ES, seed 0", "impedance: CMA-ES, seed 1",
+                      "impedance: hybrid", "budget"]
+    assert (tmp_path / "traces.png").is_file()

@@ -420,6 +420,36 @@ def test_benchmark_smoothed_gradient_runs_on_the_cells_objective(tmp_path, capsy
         assert says in capsys.readouterr().err
 
 
+def test_benchmark_repeats_every_method_with_the_next_seeds(scenario, tmp_path, capsys):
+    """--repeats 2 runs each method with seeds 5 and 6 in one process: an entry per seed
+    and method, in that order, each with its own gains file and Monte-Carlo name; random
+    search's draws follow the seed, so the two draws differ; a figure line per entry."""
+    import robust_tuning
+
+    result = robust_tuning.main([
+        "--spaces", "impedance", "--methods", "random search,gradient",
+        "--line-search", "0.1", "--smoothed", "0.03:1", "--seed", "5", "--repeats", "2",
+        "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
+        "--population", "3", "--starts", "1", "--ics", "samples:1", "--mc-samples", "2",
+        "--out", str(tmp_path)])
+    entries = result["methods"]
+    assert [(m["method"], m["seed"]) for m in entries] == [
+        ("random search", 5), ("gradient", 5), ("random search", 6), ("gradient", 6)]
+    assert result["repeats"] == 2
+    assert len({m["gains_file"] for m in entries}) == 4
+    for m in entries:
+        assert m["gains_file"].endswith(f"-seed{m['seed']}.toml")
+        assert (tmp_path / m["gains_file"]).is_file()
+        assert m["montecarlo_success"] is not None
+    searches = [m for m in entries if m["method"] == "random search"]
+    assert searches[0]["best_params"] != searches[1]["best_params"]
+    out = capsys.readouterr().out
+    assert "impedance: random search, seed 6: best" in out
+    with pytest.raises(SystemExit):
+        robust_tuning.main(["--repeats", "0"])
+    assert "--repeats: 0 is out of range: allowed an integer >= 1" in capsys.readouterr().err
+
+
 def test_deterministic_flag_is_added_before_jax_starts_and_refused_after(monkeypatch):
     """--deterministic puts XLA's deterministic-ops flag into XLA_FLAGS (once) while the
     backends have not started; in this process they have, so the benchmark refuses it by

@@ -3,6 +3,7 @@ every search space on one axis."""
 
 from __future__ import annotations
 
+from collections import Counter
 from pathlib import Path
 
 import matplotlib
@@ -21,12 +22,14 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
     """One line per entry of `methods` (each with "space", "method" and a "trace" of
     wall_s and best lists): the best objective so far against wall time after
     compilation; colour and marker = method, line style = search space; the budget as a
-    vertical line; a log axis unless `log` is False."""
+    vertical line; a log axis unless `log` is False. Where a space and method ran more
+    than once (with several seeds), each line's label gives its "seed"."""
     fig, ax = plt.subplots(figsize=(8, 5))
     spaces = sorted({m["space"] for m in methods})
     styles = dict(zip(spaces, ("-", "--", ":", "-.")))
     names = sorted({m["method"] for m in methods})
     colours = dict(zip(names, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    runs = Counter((m["space"], m["method"]) for m in methods)
     for m in methods:
         t, y = np.asarray(m["trace"]["wall_s"], float), np.asarray(m["trace"]["best"], float)
         ok = np.isfinite(y) & (np.abs(y) < 1e30)
@@ -35,7 +38,8 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
         ax.step(t[ok], y[ok], where="post", color=colours[m["method"]],
                 ls=styles[m["space"]],
                 marker=_MARKERS.get(m["method"], "."), ms=4, lw=1.3,
-                label=f"{m['space']}: {m['method']}")
+                label=f"{m['space']}: {m['method']}" + (
+                    f", seed {m['seed']}" if runs[m["space"], m["method"]] > 1 else ""))
     if budget_s is not None:
         ax.axvline(budget_s, color="k", ls=":", lw=1, label="budget")
     if log:
