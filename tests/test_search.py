@@ -852,6 +852,19 @@ def test_random_search_from_a_start_evaluates_it_first():
 
 @pytest.mark.skipif(not __import__("importlib").util.find_spec("evosax"),
                     reason="CMA-ES needs the optional evosax")
+def test_fitness_ranks_keep_the_float64_order_that_float32_ties():
+    """One failed state with CVaRs of 1.0e6 and 1.1e6: the cells objectives differ in
+    float64 but round to one float32 value, so CMA-ES is told their ranks instead; a
+    non-finite loss ranks last, ties keep their order."""
+    from diffcapture.search import cells_objective, fitness_ranks
+
+    tied = cells_objective(np.array([1.1e6, 1.0e6]), np.array([1, 1]))
+    assert tied[0] > tied[1] and np.float32(tied[0]) == np.float32(tied[1])
+    losses = np.array([tied[0], np.nan, tied[1], 0.5, np.inf, 0.5])
+    np.testing.assert_array_equal(fitness_ranks(losses), [3, 4, 2, 0, 5, 1])
+    assert fitness_ranks(losses).dtype == np.float64
+
+
 def test_cma_es_from_a_start_evaluates_it_first():
     """A warm-started CMA-ES is never worse than its start: the start itself is the first
     generation's first candidate (and only the first generation's), so the trace's first

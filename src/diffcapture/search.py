@@ -221,6 +221,20 @@ def random_search(evaluate: PopulationEvaluator, budget_s: float, population: in
     return run_to_budget(step, budget_s, trace, **kw)
 
 
+def fitness_ranks(losses: np.ndarray) -> np.ndarray:
+    """0 for the lowest loss, n - 1 for the highest (ties by position, non-finite last),
+    computed in float64. Why: the "cells" objective puts a squashed CVaR v / (1 + v)
+    behind the count, and for a large CVaR its steps are below float32's spacing (1.2e-7
+    just below 2: one failed state with a CVaR of 1.0e6 or of 1.1e6 rounds to the same
+    float32), so float32 fitness would tie sets that float64 tells apart; small integers
+    are exact in float32."""
+    v = np.asarray(losses, np.float64)
+    order = np.argsort(np.where(np.isfinite(v), v, np.inf), kind="stable")
+    ranks = np.empty(len(v), np.float64)
+    ranks[order] = np.arange(len(v))
+    return ranks
+
+
 class CMAES:
     """evosax's CMA-ES in a space's box (`box`, a `gain_box`) scaled to [0, 1]^P, started
     at its centre, or at `start` (flat log gains (P,), `start_params`: a warm start from
@@ -267,9 +281,11 @@ class CMAES:
         return flat
 
     def tell(self, losses: np.ndarray) -> None:
-        """Updates the distribution from the candidates' losses (inf or NaN: worst)."""
+        """Updates the distribution from the candidates' losses (inf or NaN: worst), as
+        their ranks (`fitness_ranks`): CMA-ES uses only the order, and the ranks keep
+        the order of float64 losses that float32 fitness would tie."""
         self.key, sub = jax.random.split(self.key)
-        fitness = jnp.asarray(np.where(np.isfinite(losses), losses, 1e30))
+        fitness = jnp.asarray(fitness_ranks(losses))
         self.state, _ = self.es.tell(sub, jnp.asarray(self._z, self._asked.mean.dtype),
                                      fitness, self._asked, self.params)
 
