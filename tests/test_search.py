@@ -850,8 +850,6 @@ def test_random_search_from_a_start_evaluates_it_first():
     assert trace.best[0] <= float(((start - ev.centre) ** 2).sum())
 
 
-@pytest.mark.skipif(not __import__("importlib").util.find_spec("evosax"),
-                    reason="CMA-ES needs the optional evosax")
 def test_fitness_ranks_keep_the_float64_order_that_float32_ties():
     """One failed state with CVaRs of 1.0e6 and 1.1e6: the cells objectives differ in
     float64 but round to one float32 value, so CMA-ES is told their ranks instead; a
@@ -865,6 +863,8 @@ def test_fitness_ranks_keep_the_float64_order_that_float32_ties():
     assert fitness_ranks(losses).dtype == np.float64
 
 
+@pytest.mark.skipif(not __import__("importlib").util.find_spec("evosax"),
+                    reason="CMA-ES needs the optional evosax")
 def test_cma_es_from_a_start_evaluates_it_first():
     """A warm-started CMA-ES is never worse than its start: the start itself is the first
     generation's first candidate (and only the first generation's), so the trace's first
