@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -703,6 +704,54 @@ def test_smoothed_gradient_drops_the_pairs_with_a_non_finite_loss():
                 dict(sigma=float("nan"), pairs=2), dict(sigma=0.1, pairs=1.5)):
         with pytest.raises(ValueError, match="sigma"):
             SmoothedGradient(base, **bad)
+
+
+def test_clip_shrinkage_is_the_mean_shrinkage_of_a_clipped_antithetic_pair():
+    """c = Phi(a) + Phi(b) - 1: 1/2 on a face, 1 far inside, and the closed form agrees
+    with the mean of e (clip(e, -b, a) - clip(-e, -b, a)) / 2 by quadrature (a fine
+    midpoint rule over +-12 sigma: its error is far below 1e-9)."""
+    from diffcapture.descent import clip_shrinkage
+
+    lo, hi = np.array([0.0, 0.0, 0.0, 0.0]), np.array([1.0, 1.0, 1.0, 0.05])
+    x = np.array([1.0, 0.99, 0.5, 0.02])  # on a face, 0.5 sigma in, far in, narrow box
+    sigma = 0.02
+    c = clip_shrinkage(x, lo, hi, sigma)
+    np.testing.assert_allclose(c[:3], [0.5, math.erf(0.5 / math.sqrt(2)) / 2 + 0.5, 1.0],
+                               rtol=1e-12)
+    n = 400_000
+    e = -12 + 24 * (np.arange(n) + 0.5) / n
+    w = np.exp(-0.5 * e ** 2) / math.sqrt(2 * math.pi) * 24 / n
+    a, b = (hi - x) / sigma, (x - lo) / sigma
+    quad = [np.sum(w * e * (np.clip(e, -bi, ai) - np.clip(-e, -bi, ai))) / 2
+            for ai, bi in zip(a, b)]
+    np.testing.assert_allclose(c, quad, rtol=0, atol=1e-9)
+    assert clip_shrinkage(np.array([1.5]), lo[:1], hi[:1], sigma)[0] == 0.5  # outside
+
+
+def test_smoothed_gradient_of_an_affine_objective_is_unbiased_at_the_box_faces():
+    """f = w.x with x on the upper face in coordinate 0 and half a sigma inside the lower
+    face in coordinate 1: the estimate's mean is w in every coordinate (clipping alone
+    would give w_0 / 2 in the first). With 4 000 pairs it lies within 5 standard errors,
+    from the pairs' own spread, of w, and the first coordinate's 5 standard errors are
+    a small part of the w_0 / 2 that the rescaling corrects."""
+    from diffcapture.descent import SmoothedGradient, clip_shrinkage
+
+    sigma, pairs = 0.05, 4000
+    base = _Quadratic()
+    lo, hi = space_box(base.space)
+    x = lo + 0.5 * (hi - lo)
+    x[0], x[1] = hi[0], lo[1] + 0.5 * sigma
+    w = np.linspace(1.0, -1.0, x.size)
+    ev = _Function(lambda flat: flat @ w)
+    _, g = SmoothedGradient(ev, sigma, pairs, seed=6)(x[None])
+    e = _draws(6, (1, pairs, x.size))[0]
+    f = ev.asked[0] @ w
+    terms = (f[1:1 + pairs] - f[1 + pairs:])[:, None] * e / (
+        2 * sigma * clip_shrinkage(x, lo, hi, sigma))
+    np.testing.assert_allclose(g[0], terms.mean(0), rtol=1e-10, atol=1e-12)
+    se = terms.std(0, ddof=1) / np.sqrt(pairs)
+    assert np.all(np.abs(g[0] - w) <= 5 * se)
+    assert 5 * se[0] < 0.25 * abs(w[0])  # so w_0 / 2 would have been caught
 
 
 @pytest.mark.parametrize("text", ["0.03", "0:4", "-1:4", "0.03:0", "0.03:1.5", "a:b", "nan:4"])

@@ -17,6 +17,7 @@ import numpy as np
 from diffcapture.conditions import TargetInitialState
 from diffcapture.search import PopulationEvaluator, SearchTrace, run_to_budget
 from diffcapture.search_box import gains_of, space_box
+from diffcapture.tune_options import SMOOTHING_RANGE, smoothing_in_range
 
 
 def tuner_gradient(tuner, evaluate: PopulationEvaluator, ics: TargetInitialState
@@ -42,8 +43,18 @@ class SmoothedGradient:
     K the pairs whose two losses are finite (a diverged or non-finite one drops its pair;
     with none left the gradient is NaN, which `line_search_descent` treats as unusable).
     x and its 2 `pairs` neighbours go through `evaluate` in one batch; neighbours that leave
-    `space_box(space, box)` are clipped to it, which biases the estimate at the box's
-    faces. The draws come from numpy's PCG64 keyed by `seed` and advance with each call,
+    `space_box(space, box)` are clipped to it. Clipping alone would shrink the estimate
+    near a face (at a face, to half the slope: only one point of a pair moves in that
+    coordinate), so coordinate i is divided by its expected shrinkage
+
+        c_i = Phi(a_i) + Phi(b_i) - 1 = E[e (clip(e, -b_i, a_i) - clip(-e, -b_i, a_i))] / 2,
+
+    a_i and b_i x's distances to the upper and lower face in units of sigma (`clip_shrinkage`).
+    Then for an objective that is affine over x's neighbourhood the estimate's mean is its
+    gradient wherever x lies in the box; more than 5 sigma from both faces c_i is 1 to
+    within 6e-7, so the interior estimate is the plain formula above. (Reflecting the
+    points instead would estimate a zero slope across the face x sits on, and could
+    never move it inwards.) The draws come from numpy's PCG64 keyed by `seed` and advance with each call,
     so a seed repeats the sequence. After each call `neighbours` holds the points it
     evaluated around x and their losses ((S 2 pairs, P), (S 2 pairs,)), so that a descent
     can count a neighbour that happened to be better than x among what its search found.
@@ -58,9 +69,9 @@ class SmoothedGradient:
 
     def __init__(self, evaluate: PopulationEvaluator, sigma: float, pairs: int,
                  seed: int = 0, box=None):
-        if not (math.isfinite(sigma) and sigma > 0) or int(pairs) != pairs or pairs < 1:
+        if not smoothing_in_range(sigma, pairs):
             raise ValueError(f"smoothed gradient sigma {sigma!r} / pairs {pairs!r}: allowed "
-                             "sigma > 0 (log-gain units) and an integer pairs >= 1")
+                             f"{SMOOTHING_RANGE}")
         self.evaluate, self.sigma, self.pairs = evaluate, float(sigma), int(pairs)
         self.lo, self.hi = space_box(evaluate.space, box)
         self.rng = np.random.Generator(np.random.PCG64(seed))
@@ -82,9 +93,28 @@ class SmoothedGradient:
         ok = np.isfinite(fp) & np.isfinite(fm)
         diff = np.where(ok, fp, 0.0) - np.where(ok, fm, 0.0)  # inf - inf never formed
         used = ok.sum(1)
+        shrink = clip_shrinkage(x, self.lo, self.hi, self.sigma)
         with np.errstate(invalid="ignore", divide="ignore"):
-            g = np.einsum("sk,skp->sp", diff, e) / (2 * self.sigma * used[:, None])
+            g = np.einsum("sk,skp->sp", diff, e) / (2 * self.sigma * used[:, None] * shrink)
         return f0, np.where(used[:, None] > 0, g, np.nan)
+
+
+def clip_shrinkage(x: np.ndarray, lo: np.ndarray, hi: np.ndarray, sigma: float
+                   ) -> np.ndarray:
+    """c = Phi(a) + Phi(b) - 1 per coordinate of x (any shape ending in P): the factor by
+    which clipping x +- sigma e (e ~ N(0, I)) to [lo, hi] shrinks the mean of the
+    antithetic estimate of an affine objective's slope, a = (hi - x) / sigma and
+    b = (x - lo) / sigma (a point outside the box counts as on its face). It lies in
+    (0, 1]: 1/2 on a face of a box much wider than sigma, 1 far inside.
+
+    Why it is exact: the + point moves sigma clip(e, -b, a) and the - point sigma
+    clip(-e, -b, a); by the symmetry of e the mean of e times their difference is
+    2 E[e clip(e, -b, a)], and integrating e^2 phi(e) by parts over (-b, a) leaves
+    Phi(a) - Phi(-b). Cross terms vanish since the coordinates' draws are independent."""
+    a = np.maximum(hi - x, 0.0) / sigma
+    b = np.maximum(x - lo, 0.0) / sigma
+    erf = np.vectorize(math.erf, otypes=[float])
+    return 0.5 * (erf(a / math.sqrt(2)) + erf(b / math.sqrt(2)))
 
 
 def line_search_descent(evaluate: PopulationEvaluator,

@@ -79,6 +79,20 @@ class TuneOptions:
                  self.gradient)
 
 
+# The smoothing's allowed range, one rule for `parse_smoothing` and
+# `descent.SmoothedGradient`: sigma in log-gain units (1e3 is far past any box's width).
+SMOOTHING_RANGE = "sigma > 0 and below 1e3 (log-gain units) and an integer pairs >= 1"
+
+
+def smoothing_in_range(sigma, pairs) -> bool:
+    """Whether (sigma, pairs) is within SMOOTHING_RANGE; NaN and non-integer pairs are
+    not."""
+    try:
+        return 0 < float(sigma) < 1e3 and int(pairs) == pairs and pairs >= 1
+    except (TypeError, ValueError):
+        return False
+
+
 def parse_smoothing(text: str | None) -> tuple[float, int] | None:
     """"SIGMA:PAIRS" (as `--smoothed` takes it, e.g. "0.03:4") as (sigma, pairs) for
     `descent.SmoothedGradient`, None for None (no smoothing); anything else raises
@@ -92,7 +106,7 @@ def parse_smoothing(text: str | None) -> tuple[float, int] | None:
         value = (float(sigma), int(pairs))
     except ValueError:
         value = (math.nan, 0)
-    if not (0 < value[0] < 1e3 and value[1] >= 1):
-        raise ValueError(f"--smoothed: {text!r} is out of range: allowed SIGMA:PAIRS, a "
-                         "number > 0 (log-gain units) and an integer >= 1")
+    if not smoothing_in_range(*value):
+        raise ValueError(f"--smoothed: {text!r} is out of range: allowed SIGMA:PAIRS, "
+                         f"{SMOOTHING_RANGE}")
     return value
