@@ -49,13 +49,13 @@ class SmoothedGradient:
 
         c_i = Phi(a_i) + Phi(b_i) - 1 = E[e (clip(e, -b_i, a_i) - clip(-e, -b_i, a_i))] / 2,
 
-    a_i and b_i x's distances to the upper and lower face in units of sigma (`clip_shrinkage`).
-    Then for an objective that is affine over x's neighbourhood the estimate's mean is its
-    gradient wherever x lies in the box; more than 5 sigma from both faces c_i is 1 to
-    within 6e-7, so the interior estimate is the plain formula above. (Reflecting the
-    points instead would estimate a zero slope across the face x sits on, and could
-    never move it inwards.) The draws come from numpy's PCG64 keyed by `seed` and advance with each call,
-    so a seed repeats the sequence. After each call `neighbours` holds the points it
+    a_i and b_i x's distances to the upper and lower face in units of sigma
+    (`clip_shrinkage`). Then for an objective that is affine over x's neighbourhood the
+    estimate's mean is its gradient wherever x lies in the box; more than 5 sigma from
+    both faces c_i is 1 to within 6e-7, so the interior estimate is the plain formula
+    above. (Reflecting the points instead would estimate a zero slope across the face x
+    sits on, and could never move it inwards.) The draws come from numpy's PCG64 keyed by
+    `seed` and advance with each call, so a seed repeats the sequence. After each call `neighbours` holds the points it
     evaluated around x and their losses ((S 2 pairs, P), (S 2 pairs,)), so that a descent
     can count a neighbour that happened to be better than x among what its search found.
 
