@@ -55,9 +55,10 @@ class SmoothedGradient:
     both faces c_i is 1 to within 6e-7, so the interior estimate is the plain formula
     above. (Reflecting the points instead would estimate a zero slope across the face x
     sits on, and could never move it inwards.) The draws come from numpy's PCG64 keyed by
-    `seed` and advance with each call, so a seed repeats the sequence. After each call `neighbours` holds the points it
-    evaluated around x and their losses ((S 2 pairs, P), (S 2 pairs,)), so that a descent
-    can count a neighbour that happened to be better than x among what its search found.
+    `seed` and advance with each call, so a seed repeats the sequence. After each call
+    `neighbours` holds the points it evaluated around x and their losses
+    ((S 2 pairs, P), (S 2 pairs,)), so that a descent can count a neighbour that happened
+    to be better than x among what its search found.
 
     Why: the 60 s capture's objective is only piecewise smooth. Its pathwise (autodiff)
     gradient is exact but holds over less than 1e-5 in log-gain units, while the
