@@ -52,7 +52,8 @@ Methods (--methods), each stopped at --budget-s seconds of wall time after compi
   same-seed CMA-ES runs part after their first generation (benchmarks/determinism.py).
   There one run is one draw: --repeats N runs every method with seeds --seed to --seed +
   N - 1 in one process, compiling once, and the JSON has an entry (with its "seed") for
-  each.
+  each. An entry's "compile_s" is the compilation that entry needed had it run alone
+  (the shared forward program's included), so under --repeats it is not to be summed.
 
 Every method's best set is then judged on the 30 Table 3-layout cells with the
 actuators' physical clip over --verdict-duration seconds (default the scenario's 60 s),
