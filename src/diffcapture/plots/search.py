@@ -15,6 +15,14 @@ import numpy as np  # noqa: E402
 _MARKERS = {"random search": "s", "CMA-ES": "^", "gradient": "o", "hybrid": "D"}
 
 
+def entry_label(entry: dict, with_seed: bool) -> str:
+    """"space: method" of a search entry (a dict with "space", "method" and, for
+    `with_seed`, "seed"), with ", seed S" where `with_seed`: one label for the figure's
+    lines, the Monte-Carlo names and the summary lines of `benchmarks/robust_tuning.py`."""
+    name = f"{entry['space']}: {entry['method']}"
+    return f"{name}, seed {entry['seed']}" if with_seed else name
+
+
 def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | None = None,
                        title: str = "Robust tuning at equal wall time",
                        ylabel: str = "best objective so far (CVaR of J + penalty)",
@@ -38,8 +46,7 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
         ax.step(t[ok], y[ok], where="post", color=colours[m["method"]],
                 ls=styles[m["space"]],
                 marker=_MARKERS.get(m["method"], "."), ms=4, lw=1.3,
-                label=f"{m['space']}: {m['method']}" + (
-                    f", seed {m['seed']}" if runs[m["space"], m["method"]] > 1 else ""))
+                label=entry_label(m, runs[m["space"], m["method"]] > 1))
     if budget_s is not None:
         ax.axvline(budget_s, color="k", ls=":", lw=1, label="budget")
     if log:
