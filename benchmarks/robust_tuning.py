@@ -255,12 +255,12 @@ def montecarlo_success(args, scenario, entries, set_tables) -> dict | None:
     "montecarlo_interval" (Wilson's 95 %), and the run's own record, returned."""
     if args.mc_samples == 0:
         return None
-    from diffcapture import (default_spec_path, draw_samples, entry_label, load_spec,
+    from diffcapture import (default_spec_path, draw_samples, entry_labels, load_spec,
                              run_montecarlo)
 
     spec = load_spec(default_spec_path(), scenario)
     samples = draw_samples(spec, scenario, args.mc_samples)
-    names = [entry_label(e, args.repeats > 1) for e in entries] + ["defaults"]
+    names = entry_labels(entries) + ["defaults"]
     sets = list(zip(names, set_tables))
     t0 = time.perf_counter()
     mc = run_montecarlo(scenario, samples, sets, duration=args.verdict_duration)
@@ -533,7 +533,7 @@ def main(argv=None) -> dict:
         "args": vars(args)}
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
-    from diffcapture import entry_label, plot_search_traces
+    from diffcapture import entry_labels, plot_search_traces
 
     plot_search_traces(entries, out / f"{stem}.png", args.budget_s,
                        title=f"Robust tuning at equal wall time ({dev.device_kind}, "
@@ -542,10 +542,10 @@ def main(argv=None) -> dict:
                        **({} if args.aggregate == "cvar" else dict(
                            ylabel="best objective so far (states failed + squashed CVaR)",
                            log=False)))
-    for e in entries:
+    for e, label in zip(entries, entry_labels(entries)):
         mc = ("" if e["montecarlo_success"] is None
               else f", Monte Carlo {100 * e['montecarlo_success']:.1f} %")
-        print(f"{entry_label(e, args.repeats > 1):>28}: best {e['best_objective']:.5g} in "
+        print(f"{label:>28}: best {e['best_objective']:.5g} in "
               f"{e['wall_s']:.1f} s, {e['rollouts']} rollouts, Table 3 "
               f"{e['table3_pass_count']}/30{mc}")
     return result

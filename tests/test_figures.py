@@ -218,4 +218,6 @@ def test_search_traces_label_a_repeated_method_by_its_seed(tmp_path, monkeypatch
     _, labels = fig.axes[0].get_legend_handles_labels()
     assert labels == ["impedance: CMA-ES, seed 0", "impedance: CMA-ES, seed 1",
                       "impedance: hybrid", "budget"]
+    # the names robust_tuning gives the Monte Carlo and its summary lines: the same rule
+    assert search.entry_labels(entries) == labels[:-1]
     assert (tmp_path / "traces.png").is_file()

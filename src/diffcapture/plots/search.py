@@ -17,10 +17,17 @@ _MARKERS = {"random search": "s", "CMA-ES": "^", "gradient": "o", "hybrid": "D"}
 
 def entry_label(entry: dict, with_seed: bool) -> str:
     """"space: method" of a search entry (a dict with "space", "method" and, for
-    `with_seed`, "seed"), with ", seed S" where `with_seed`: one label for the figure's
-    lines, the Monte-Carlo names and the summary lines of `benchmarks/robust_tuning.py`."""
+    `with_seed`, "seed"), with ", seed S" where `with_seed`."""
     name = f"{entry['space']}: {entry['method']}"
     return f"{name}, seed {entry['seed']}" if with_seed else name
+
+
+def entry_labels(entries: list[dict]) -> list[str]:
+    """The label of each entry: "space: method", with its seed where that space and
+    method occur more than once. One rule for the figure's lines, the Monte-Carlo names
+    and the summary lines of `benchmarks/robust_tuning.py`, so that they always agree."""
+    runs = Counter((e["space"], e["method"]) for e in entries)
+    return [entry_label(e, runs[e["space"], e["method"]] > 1) for e in entries]
 
 
 def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | None = None,
@@ -37,8 +44,7 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
     styles = dict(zip(spaces, ("-", "--", ":", "-.")))
     names = sorted({m["method"] for m in methods})
     colours = dict(zip(names, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
-    runs = Counter((m["space"], m["method"]) for m in methods)
-    for m in methods:
+    for m, label in zip(methods, entry_labels(methods)):
         t, y = np.asarray(m["trace"]["wall_s"], float), np.asarray(m["trace"]["best"], float)
         ok = np.isfinite(y) & (np.abs(y) < 1e30)
         if not ok.any():
@@ -46,7 +52,7 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
         ax.step(t[ok], y[ok], where="post", color=colours[m["method"]],
                 ls=styles[m["space"]],
                 marker=_MARKERS.get(m["method"], "."), ms=4, lw=1.3,
-                label=entry_label(m, runs[m["space"], m["method"]] > 1))
+                label=label)
     if budget_s is not None:
         ax.axvline(budget_s, color="k", ls=":", lw=1, label="budget")
     if log:
