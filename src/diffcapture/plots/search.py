@@ -15,19 +15,15 @@ import numpy as np  # noqa: E402
 _MARKERS = {"random search": "s", "CMA-ES": "^", "gradient": "o", "hybrid": "D"}
 
 
-def entry_label(entry: dict, with_seed: bool) -> str:
-    """"space: method" of a search entry (a dict with "space", "method" and, for
-    `with_seed`, "seed"), with ", seed S" where `with_seed`."""
-    name = f"{entry['space']}: {entry['method']}"
-    return f"{name}, seed {entry['seed']}" if with_seed else name
-
-
 def entry_labels(entries: list[dict]) -> list[str]:
-    """The label of each entry: "space: method", with its seed where that space and
-    method occur more than once. One rule for the figure's lines, the Monte-Carlo names
-    and the summary lines of `benchmarks/robust_tuning.py`, so that they always agree."""
+    """The label of each search entry (a dict with "space", "method" and "seed"):
+    "space: method", with ", seed S" where that space and method occur more than once.
+    One rule for the figure's lines, the Monte-Carlo names and the summary lines of
+    `benchmarks/robust_tuning.py`, so that they always agree."""
     runs = Counter((e["space"], e["method"]) for e in entries)
-    return [entry_label(e, runs[e["space"], e["method"]] > 1) for e in entries]
+    return [f"{e['space']}: {e['method']}"
+            + (f", seed {e['seed']}" if runs[e["space"], e["method"]] > 1 else "")
+            for e in entries]
 
 
 def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | None = None,
