@@ -129,11 +129,15 @@ def test_evaluator_scores_what_the_tuner_differentiates(scenario, bundle):
     """The forward evaluator and the Tuner score one objective: for a run shorter than
     the hold time neither judges the hold, so the two agree on the same sets and states.
     0.1 s: long enough for the plates to touch (at 0.02 s the gains do not matter yet).
+    The tuner's objective is evaluated forward only, as its step evaluates it before
+    differentiating (a gradient compile would cost minutes here and test nothing more:
+    test_tune.py checks that gradient against finite differences).
     Tolerance: two separately compiled float64 programs (a batched scan against the
     tuner's checkpointed one) of 50 steps, summing in different orders; measured apart
     by about 4e-12 of the loss, 1e-9 leaves room for the contact dynamics to amplify
     that rounding differently elsewhere."""
     from diffcapture import Tuner, gains_of
+    from diffcapture.conditions import as_batch
 
     ics = ic_samples(2, seed=0, dtype=np.float64)
     ev = PopulationEvaluator(scenario, search_space("impedance+pd", 2),
@@ -141,11 +145,13 @@ def test_evaluator_scores_what_the_tuner_differentiates(scenario, bundle):
     params = random_params(ev.space, 2, seed=5)
     ours = ev(params)
     assert abs(ours["loss"][0] / ours["loss"][1] - 1) > 0.1  # the gains matter here
-    options = dataclasses.replace(ev.options, per_arm=False, tune_base_pd=True,
-                                  gradient="forward")
+    options = dataclasses.replace(ev.options, per_arm=False, tune_base_pd=True)
     tuner = Tuner(bundle, options, alpha=ev.alpha)
-    theirs = tuner.evaluate(gains_of(ev.space, params, ev.fixed), ev.ics)
-    np.testing.assert_allclose(ours["loss"], np.asarray(theirs["loss"]), rtol=1e-9)
+    gains = jax.tree_util.tree_map(jnp.asarray, gains_of(ev.space, params, ev.fixed))
+    encoded = tuner.space.encode(jax.device_get(gains))
+    states = as_batch(ev.ics, jnp.float64)
+    theirs = jax.jit(jax.vmap(lambda p, g: tuner.objective(p, g, states)[0]))(encoded, gains)
+    np.testing.assert_allclose(ours["loss"], np.asarray(theirs), rtol=1e-9)
 
 
 def test_cells_objective_puts_the_states_passed_first():

@@ -2,10 +2,11 @@
 objective) against central finite differences, checkpointed against plain reverse mode,
 optimiser steps that lower the objective, the per-start guards, and named errors.
 
-A gradient compile of this model costs minutes on a 2-core CPU, so the whole file shares
-two: one checkpointed step (`tuner`, 2 starts, 1 target state, 0.25 s) used by every
-gradient test and by the CLI test (same shapes, so JAX's persistent cache serves it), and
-one plain (un-checkpointed) step for the comparison.
+A gradient compile of this model costs minutes on a 2-core CPU, so the default run shares
+two: one checkpointed reverse-mode step (`tuner`, 2 starts, 1 target state, 0.25 s) used
+by every gradient test and by the CLI test (same shapes, so JAX's persistent cache serves
+it), and one forward-mode step for the comparison of modes. The plain (un-checkpointed)
+step is compared in a `slow` test.
 """
 
 from __future__ import annotations
@@ -115,6 +116,10 @@ def test_loss_is_J_plus_penalty_and_J_is_exact(tuner, at_start):
     assert m["margins"][0][3] < 0 and m["penalty"][0] > 0
 
 
+@pytest.mark.slow  # a second reverse-mode compile of the tuner (minutes on 2 cores). The
+# two programs differ only by jax.checkpoint around each chunk, which recomputes rather
+# than stores; the checkpointed gradient's central-difference check above stays in the
+# default run (as in test_gradients.py, whose plain-mode comparison is slow too).
 def test_checkpointed_and_plain_gradients_agree(bundle, tuner, start, nominal_ic, at_start):
     plain = Tuner(bundle, dataclasses.replace(OPTIONS, checkpoint=False))
     m = plain.evaluate(stack_gains([start, start]), nominal_ic)
