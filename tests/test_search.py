@@ -147,8 +147,8 @@ def test_evaluator_scores_what_the_tuner_differentiates(scenario, bundle):
     assert abs(ours["loss"][0] / ours["loss"][1] - 1) > 0.1  # the gains matter here
     options = dataclasses.replace(ev.options, per_arm=False, tune_base_pd=True)
     tuner = Tuner(bundle, options, alpha=ev.alpha)
-    gains = jax.tree_util.tree_map(jnp.asarray, gains_of(ev.space, params, ev.fixed))
-    encoded = tuner.space.encode(jax.device_get(gains))
+    gains = gains_of(ev.space, params, ev.fixed)  # numpy, as the tuner's encode takes it
+    encoded = tuner.space.encode(gains)
     states = as_batch(ev.ics, jnp.float64)
     theirs = jax.jit(jax.vmap(lambda p, g: tuner.objective(p, g, states)[0]))(encoded, gains)
     np.testing.assert_allclose(ours["loss"], np.asarray(theirs), rtol=1e-9)
