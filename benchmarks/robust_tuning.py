@@ -63,7 +63,7 @@ and, with the defaults, on the same --mc-samples draws of the package's dispersi
 the truncated and the full gradient and whether a step along the truncated one lowers the
 objective. Output: robust_tuning-<device>-<date>[-<tag>].json and .png under --out, and
 each method's best set as a gains file in the folder <the same stem>-gains/ (for
-`diffcapture range --gains`).
+`diffcapture range --gains`). --replot RESULT_JSON draws a saved result's figure again.
 """
 
 from __future__ import annotations
@@ -153,6 +153,9 @@ def _args(argv=None):
                          "search where one draw is not a measurement (a GPU)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--replot", default=None, metavar="RESULT_JSON",
+                    help="only draw the figure of a saved result again (next to it), "
+                         "for example after a change to the figure's code")
     args = ap.parse_args(argv)
     try:
         args.line_search_steps = (tuple(float(x) for x in args.line_search.split(",") if x)
@@ -296,8 +299,41 @@ def _request_deterministic_ops() -> None:
     os.environ["XLA_FLAGS"] = f"{flags} {DETERMINISTIC_OPS}".strip()
 
 
+def draw_figure(result: dict, path: Path) -> None:
+    """The figure of a result (best objective so far against wall time, every entry on
+    one axis), from the result's own fields: what a run draws, and what --replot draws
+    again from a saved JSON."""
+    from diffcapture import plot_search_traces
+
+    aggregate = result["args"]["aggregate"]
+    plot_search_traces(result["methods"], path, result["budget_s"],
+                       title=f"Robust tuning at equal wall time ({result['device']}, "
+                             f"{result['scale']} scale, {aggregate} over "
+                             f"{result['objective']['n_ics']} initial states, alpha "
+                             f"{result['args']['alpha']})",
+                       **({} if aggregate == "cvar" else dict(
+                           ylabel="best objective so far (states failed + squashed CVaR)",
+                           log=False)))
+
+
+def replot(path: str) -> Path:
+    """Draws a saved result's figure again, next to its JSON (same stem, .png)."""
+    json_path = Path(path)
+    try:
+        result = json.loads(json_path.read_text())
+        figure = json_path.with_suffix(".png")
+        draw_figure(result, figure)
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"--replot: {path} is not a readable robust_tuning result "
+                         f"({type(e).__name__}: {e})") from None
+    print(f"redrew {figure}")
+    return figure
+
+
 def main(argv=None) -> dict:
     args = _args(argv)
+    if args.replot:
+        return {"figure": str(replot(args.replot))}
     if args.float64:
         os.environ["JAX_ENABLE_X64"] = "1"
     if args.deterministic:
@@ -533,15 +569,9 @@ def main(argv=None) -> dict:
         "args": vars(args)}
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
-    from diffcapture import entry_labels, plot_search_traces
+    from diffcapture import entry_labels
 
-    plot_search_traces(entries, out / f"{stem}.png", args.budget_s,
-                       title=f"Robust tuning at equal wall time ({dev.device_kind}, "
-                             f"{result['scale']} scale, {args.aggregate} over {n_ics} "
-                             f"initial states, alpha {args.alpha})",
-                       **({} if args.aggregate == "cvar" else dict(
-                           ylabel="best objective so far (states failed + squashed CVaR)",
-                           log=False)))
+    draw_figure(result, out / f"{stem}.png")
     for e, label in zip(entries, entry_labels(entries)):
         mc = ("" if e["montecarlo_success"] is None
               else f", Monte Carlo {100 * e['montecarlo_success']:.1f} %")

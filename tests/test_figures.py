@@ -204,7 +204,7 @@ def test_legends_sit_outside_the_data(bundle, scenario, log, kind):
 
 def test_search_traces_label_a_repeated_method_by_its_seed(tmp_path, monkeypatch):
     """One line per entry; the seed enters a label only where a space and method ran more
-    than once."""
+    than once, and those repeats are drawn apart (shade and marker fill)."""
     from diffcapture.plots import search
 
     kept = []
@@ -220,4 +220,12 @@ def test_search_traces_label_a_repeated_method_by_its_seed(tmp_path, monkeypatch
                       "impedance: hybrid", "budget"]
     # the names robust_tuning gives the Monte Carlo and its summary lines: the same rule
     assert search.entry_labels(entries) == labels[:-1]
+    from matplotlib.colors import to_rgb
+
+    lines = fig.axes[0].get_lines()[:3]
+    seed0, seed1, hybrid = ((to_rgb(ln.get_color()), ln.get_fillstyle()) for ln in lines)
+    assert seed0[0] != seed1[0] and seed0[1] != seed1[1]
+    # a method that ran once keeps its colour of the cycle, filled
+    cycle = search.plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    assert hybrid == (to_rgb(cycle[1]), "full")
     assert (tmp_path / "traces.png").is_file()

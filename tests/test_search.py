@@ -293,6 +293,23 @@ def test_benchmark_json_schema_on_a_tiny_run(scenario, tmp_path):
                                    rtol=EXACT)
     assert saved["montecarlo"]["n_samples"] == 2
     assert 0.0 <= saved["montecarlo"]["defaults_success"] <= 1.0
+    # --replot draws the figure again from the JSON alone
+    png = next(tmp_path.glob("*.png"))
+    png.unlink()
+    json_path = next(tmp_path.glob("*.json"))
+    assert robust_tuning.main(["--replot", str(json_path)]) == {"figure": str(png)}
+    assert png.is_file() and png.stat().st_size > 0
+
+
+def test_replot_refuses_what_is_not_a_result(tmp_path):
+    import robust_tuning
+
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"methods": []}')
+    for path in (bad, tmp_path / "missing.json"):
+        with pytest.raises(SystemExit, match="--replot: .* is not a readable robust_tuning "
+                                             "result"):
+            robust_tuning.main(["--replot", str(path)])
 
 
 @pytest.mark.parametrize("saturation", ["smooth", "clip"])

@@ -13,6 +13,17 @@ import matplotlib.pyplot as plt  # noqa: E402  (after the non-interactive backen
 import numpy as np  # noqa: E402
 
 _MARKERS = {"random search": "s", "CMA-ES": "^", "gradient": "o", "hybrid": "D"}
+# Repeats of one space and method (several seeds) share its colour, each a shade darker
+# or lighter, and alternate filled and open markers, so that their lines stay apart.
+_REPEAT_FILL = ("full", "none")
+
+
+def _shade(colour, k: int, n: int):
+    """The k-th of n shades of `colour`: from 35 % darker (k = 0) to 35 % lighter
+    (k = n - 1), the colour itself when n is 1."""
+    rgb = np.asarray(matplotlib.colors.to_rgb(colour))
+    f = 0.0 if n == 1 else -0.35 + 0.7 * k / (n - 1)
+    return tuple(rgb * (1 + f) if f < 0 else rgb + (1 - rgb) * f)
 
 
 def entry_labels(entries: list[dict]) -> list[str]:
@@ -34,21 +45,26 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
     wall_s and best lists): the best objective so far against wall time after
     compilation; colour and marker = method, line style = search space; the budget as a
     vertical line; a log axis unless `log` is False. Where a space and method ran more
-    than once (with several seeds), each line's label gives its "seed"."""
+    than once (with several seeds), each line's label gives its "seed", and the repeats
+    take successive shades of the method's colour with filled and open markers in turn."""
     fig, ax = plt.subplots(figsize=(8, 5))
     spaces = sorted({m["space"] for m in methods})
     styles = dict(zip(spaces, ("-", "--", ":", "-.")))
     names = sorted({m["method"] for m in methods})
     colours = dict(zip(names, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    runs = Counter((m["space"], m["method"]) for m in methods)
+    seen: Counter = Counter()
     for m, label in zip(methods, entry_labels(methods)):
+        run = (m["space"], m["method"])
+        k = seen[run]
+        seen[run] += 1
         t, y = np.asarray(m["trace"]["wall_s"], float), np.asarray(m["trace"]["best"], float)
         ok = np.isfinite(y) & (np.abs(y) < 1e30)
         if not ok.any():
             continue
-        ax.step(t[ok], y[ok], where="post", color=colours[m["method"]],
-                ls=styles[m["space"]],
-                marker=_MARKERS.get(m["method"], "."), ms=4, lw=1.3,
-                label=label)
+        ax.step(t[ok], y[ok], where="post", color=_shade(colours[m["method"]], k, runs[run]),
+                ls=styles[m["space"]], marker=_MARKERS.get(m["method"], "."),
+                fillstyle=_REPEAT_FILL[k % len(_REPEAT_FILL)], ms=4, lw=1.3, label=label)
     if budget_s is not None:
         ax.axvline(budget_s, color="k", ls=":", lw=1, label="budget")
     if log:
