@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import SHORT_DURATION
+from conftest import SHORT_DURATION, SUITE_USES_CLASSIC_EMITTERS, \
+    default_emitters_environment
 from diffcapture.control import make_gains, stack_gains
 from diffcapture.conditions import TargetInitialState
 from diffcapture.rollout import Rollout
@@ -125,6 +126,48 @@ def test_vmap_equals_loop(runs, simulate_short):
     # The three environments really differ, and all touched the target.
     assert np.ptp(first.final_qvel[:, -3]) > 1e-3
     assert np.all(first.accumulators["first_contact"] > 0)
+
+
+_DEFAULT_EMITTERS_RUN = """
+import sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+import conftest
+assert not conftest.SUITE_USES_CLASSIC_EMITTERS
+import test_rollout as t
+from diffcapture.control import stack_gains
+from diffcapture.rollout import Rollout
+s = conftest.Scenario()
+r = Rollout(conftest.build_model(s), duration=conftest.SHORT_DURATION)(
+    stack_gains(t._gain_sets(s)), t._ics())
+np.savez(sys.argv[2], final_qpos=r.final_qpos, final_qvel=r.final_qvel,
+         **{"acc_" + k: v for k, v in r.accumulators.items()})
+"""
+
+
+@pytest.mark.skipif(not SUITE_USES_CLASSIC_EMITTERS,
+                    reason="the suite compiles with XLA's default CPU emitters already")
+def test_default_cpu_emitters_give_the_same_numbers(runs, tmp_path):
+    """The suite compiles with XLA's classic CPU fusion emitters (conftest: faster to
+    compile); users' runs keep the default ones. The same batch as `runs["first"]`,
+    compiled in a subprocess with the defaults, agrees with it to ROUNDING_RTOL: the
+    same computation fused differently, so it sums in a different order."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = tmp_path / "default_emitters.npz"
+    tests = Path(__file__).resolve().parent
+    proc = subprocess.run([sys.executable, "-c", _DEFAULT_EMITTERS_RUN, str(tests), str(out)],
+                          env=default_emitters_environment(), capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    theirs = np.load(out)
+    first = runs["first"]
+    _assert_acc_close({k: theirs["acc_" + k] for k in ACC_FIELDS}, first.accumulators)
+    for name in ("final_qpos", "final_qvel"):
+        ours = getattr(first, name)
+        np.testing.assert_allclose(theirs[name], ours, rtol=ROUNDING_RTOL,
+                                   atol=ROUNDING_RTOL * np.abs(ours).max())
 
 
 def test_second_call_does_not_recompile(runs):
