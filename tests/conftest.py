@@ -1,14 +1,14 @@
-"""Suite-wide set-up: float64, a persistent compilation cache, XLA's classic CPU fusion
-emitters, shared models.
+"""Suite-wide set-up: float64, a persistent compilation cache, faster XLA compiles,
+shared models.
 
 float64 is on for every test because the checks compare against C MuJoCo (double) and
 finite differences at rounding-level tolerances. Compiled functions land in the
 git-ignored `.jax_cache/` at the repository root, so a second run of the suite skips most
-of the 20-60 s compiles. Most of a cold run is XLA compiling, and XLA's CPU backend
-compiles this model's programs about a quarter faster with its classic fusion emitters
-than with its newer MLIR-based ones, the default (measured below); the suite uses them,
-and test_rollout.py checks that the default emitters give the same numbers to rounding.
-Models are built once per session and shared by every test module that needs them.
+of the 20-60 s compiles. Most of a cold run is XLA compiling, so the suite asks XLA's CPU
+backend for two choices that compile this model's programs faster (SUITE_XLA_FLAGS,
+measured below), and test_rollout.py checks that XLA's defaults give the same numbers
+to rounding. Models are built once per session and shared by every test module that
+needs them.
 """
 
 from __future__ import annotations
@@ -19,46 +19,56 @@ import subprocess
 import sys
 from pathlib import Path
 
-# The whole default run from a cold cache on a 2-core CPU (Xeon at 2.00 GHz): 1 135 s of
-# pytest with this flag against 1 494 s without. The package itself never sets it: runs
+# XLA's classic CPU fusion emitters instead of its newer MLIR-based ones (the default),
+# and LLVM without its expensive optimisation passes. The whole default run from a cold
+# cache on a 2-core CPU (Xeon at 2.00 GHz, -n 2): 1 494 s of pytest with XLA's defaults,
+# 1 135 s with the first flag and 1 037 s with both; one reverse-mode gradient of a
+# 0.3 s rollout compiles in 86 s, 65 s and 49 s. The package itself never sets them: runs
 # outside the suite keep XLA's defaults.
-CLASSIC_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
-# Set by this file where it added the flag, so that pytest-xdist's workers (which inherit
-# the environment) know the flag is the suite's and not their caller's choice.
-_SUITE_ADDED_FLAG = "DIFFCAPTURE_SUITE_CLASSIC_EMITTERS"
+SUITE_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",
+                   "--xla_llvm_disable_expensive_passes=true")
+XLA_DEFAULT_FLAGS = ("--xla_cpu_use_fusion_emitters=true",
+                     "--xla_llvm_disable_expensive_passes=false")
+# Set by this file where it added the flags, so that pytest-xdist's workers (which
+# inherit the environment) know the flags are the suite's and not their caller's choice.
+_SUITE_ADDED_FLAGS = "DIFFCAPTURE_SUITE_XLA_FLAGS"
 
 
-def _use_classic_emitters() -> bool:
-    """Adds CLASSIC_EMITTERS to XLA_FLAGS before JAX starts its CPU backend, unless
-    XLA_FLAGS already chooses the emitters or the installed XLA does not know the flag
-    (an unknown flag aborts XLA, so a subprocess asks first). True if the suite's flag is
+def _flag_name(flag: str) -> str:
+    return flag.split("=")[0]
+
+
+def _use_suite_xla_flags() -> bool:
+    """Adds SUITE_XLA_FLAGS to XLA_FLAGS before JAX starts its CPU backend, unless
+    XLA_FLAGS already sets either of them or the installed XLA does not know them (an
+    unknown flag aborts XLA, so a subprocess asks first). True if the suite's flags are
     in force."""
-    if os.environ.get(_SUITE_ADDED_FLAG) == "1":
+    if os.environ.get(_SUITE_ADDED_FLAGS) == "1":
         return True
     flags = os.environ.get("XLA_FLAGS", "")
-    if "--xla_cpu_use_fusion_emitters" in flags:
+    if any(_flag_name(f) in flags for f in SUITE_XLA_FLAGS):
         return False
-    trial = dict(os.environ, XLA_FLAGS=f"{flags} {CLASSIC_EMITTERS}".strip(),
+    trial = dict(os.environ, XLA_FLAGS=" ".join([flags, *SUITE_XLA_FLAGS]).strip(),
                  JAX_PLATFORMS="cpu")
     known = subprocess.run([sys.executable, "-c",
                             "import jax; jax.numpy.zeros(1).block_until_ready()"],
                            env=trial, capture_output=True).returncode == 0
     if known:
         os.environ["XLA_FLAGS"] = trial["XLA_FLAGS"]
-        os.environ[_SUITE_ADDED_FLAG] = "1"
+        os.environ[_SUITE_ADDED_FLAGS] = "1"
     return known
 
 
-SUITE_USES_CLASSIC_EMITTERS = _use_classic_emitters()
+SUITE_USES_ITS_XLA_FLAGS = _use_suite_xla_flags()
 
 
-def default_emitters_environment() -> dict[str, str]:
-    """The environment of a subprocess that compiles with XLA's default CPU emitters
-    (its XLA_FLAGS without the suite's flag, and the default stated explicitly so that
-    this file leaves it alone there)."""
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if f != CLASSIC_EMITTERS]
-    env = {k: v for k, v in os.environ.items() if k != _SUITE_ADDED_FLAG}
-    env["XLA_FLAGS"] = " ".join(flags + ["--xla_cpu_use_fusion_emitters=true"])
+def xla_defaults_environment() -> dict[str, str]:
+    """The environment of a subprocess that compiles with XLA's defaults for the suite's
+    flags (its XLA_FLAGS without them, and the defaults stated explicitly so that this
+    file leaves them alone there)."""
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if f not in SUITE_XLA_FLAGS]
+    env = {k: v for k, v in os.environ.items() if k != _SUITE_ADDED_FLAGS}
+    env["XLA_FLAGS"] = " ".join(flags + list(XLA_DEFAULT_FLAGS))
     return env
 
 

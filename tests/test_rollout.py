@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import SHORT_DURATION, SUITE_USES_CLASSIC_EMITTERS, \
-    default_emitters_environment
+from conftest import SHORT_DURATION, SUITE_USES_ITS_XLA_FLAGS, \
+    xla_defaults_environment
 from diffcapture.control import make_gains, stack_gains
 from diffcapture.conditions import TargetInitialState
 from diffcapture.rollout import Rollout
@@ -128,12 +128,12 @@ def test_vmap_equals_loop(runs, simulate_short):
     assert np.all(first.accumulators["first_contact"] > 0)
 
 
-_DEFAULT_EMITTERS_RUN = """
+_XLA_DEFAULTS_RUN = """
 import sys
 import numpy as np
 sys.path.insert(0, sys.argv[1])
 import conftest
-assert not conftest.SUITE_USES_CLASSIC_EMITTERS
+assert not conftest.SUITE_USES_ITS_XLA_FLAGS
 import test_rollout as t
 from diffcapture.control import stack_gains
 from diffcapture.rollout import Rollout
@@ -145,21 +145,22 @@ np.savez(sys.argv[2], final_qpos=r.final_qpos, final_qvel=r.final_qvel,
 """
 
 
-@pytest.mark.skipif(not SUITE_USES_CLASSIC_EMITTERS,
-                    reason="the suite compiles with XLA's default CPU emitters already")
-def test_default_cpu_emitters_give_the_same_numbers(runs, tmp_path):
-    """The suite compiles with XLA's classic CPU fusion emitters (conftest: faster to
-    compile); users' runs keep the default ones. The same batch as `runs["first"]`,
-    compiled in a subprocess with the defaults, agrees with it to ROUNDING_RTOL: the
-    same computation fused differently, so it sums in a different order."""
+@pytest.mark.skipif(not SUITE_USES_ITS_XLA_FLAGS,
+                    reason="the suite compiles with XLA's defaults already")
+def test_xla_defaults_give_the_same_numbers(runs, tmp_path):
+    """The suite compiles with XLA's classic CPU fusion emitters and without LLVM's
+    expensive passes (conftest: faster to compile); users' runs keep XLA's defaults. The
+    same batch as `runs["first"]`, compiled in a subprocess with the defaults, agrees
+    with it to ROUNDING_RTOL: the same computation fused and optimised differently, so
+    it may sum in a different order."""
     import subprocess
     import sys
     from pathlib import Path
 
-    out = tmp_path / "default_emitters.npz"
+    out = tmp_path / "xla_defaults.npz"
     tests = Path(__file__).resolve().parent
-    proc = subprocess.run([sys.executable, "-c", _DEFAULT_EMITTERS_RUN, str(tests), str(out)],
-                          env=default_emitters_environment(), capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-c", _XLA_DEFAULTS_RUN, str(tests), str(out)],
+                          env=xla_defaults_environment(), capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     theirs = np.load(out)
     first = runs["first"]
