@@ -5,10 +5,10 @@ float64 is on for every test because the checks compare against C MuJoCo (double
 finite differences at rounding-level tolerances. Compiled functions land in the
 git-ignored `.jax_cache/` at the repository root, so a second run of the suite skips most
 of the 20-60 s compiles. Most of a cold run is XLA compiling, so the suite asks XLA's CPU
-backend for two choices that compile this model's programs faster (SUITE_XLA_FLAGS,
-measured below), and test_rollout.py checks that XLA's defaults give the same numbers
-to rounding. Models are built once per session and shared by every test module that
-needs them.
+backend for its classic fusion emitters, which compile this model's programs faster
+(SUITE_XLA_FLAGS, measured below), and test_rollout.py checks that XLA's defaults give
+the same numbers to rounding. Models are built once per session and shared by every
+test module that needs them.
 """
 
 from __future__ import annotations
@@ -19,16 +19,17 @@ import subprocess
 import sys
 from pathlib import Path
 
-# XLA's classic CPU fusion emitters instead of its newer MLIR-based ones (the default),
-# and LLVM without its expensive optimisation passes. The whole default run from a cold
-# cache on a 2-core CPU (Xeon at 2.00 GHz, -n 2): 1 494 s of pytest with XLA's defaults,
-# 1 135 s with the first flag and 1 037 s with both; one reverse-mode gradient of a
-# 0.3 s rollout compiles in 86 s, 65 s and 49 s. The package itself never sets them: runs
-# outside the suite keep XLA's defaults.
-SUITE_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",
-                   "--xla_llvm_disable_expensive_passes=true")
-XLA_DEFAULT_FLAGS = ("--xla_cpu_use_fusion_emitters=true",
-                     "--xla_llvm_disable_expensive_passes=false")
+# XLA's classic CPU fusion emitters instead of its newer MLIR-based ones (the default).
+# The whole default run from a cold cache on a 2-core CPU (Xeon at 2.00 GHz, -n 2): 1 494 s
+# of pytest with XLA's defaults, 1 135 s with this flag; in clean clones with .ci/run,
+# 927 s against 1 473 s for the suite before it. One reverse-mode gradient of a 0.3 s
+# rollout compiles in 65-70 s instead of 86 s. Adding --xla_llvm_disable_expensive_passes
+# cut that compile to 49 s, but the whole run was 9 % faster in one pair of runs and 12 %
+# slower in another (forward rollouts run up to 20 % slower without those passes), so it
+# is not used. The package itself never sets the flag: runs outside the suite keep XLA's
+# defaults.
+SUITE_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+XLA_DEFAULT_FLAGS = ("--xla_cpu_use_fusion_emitters=true",)
 # Set by this file where it added the flags, so that pytest-xdist's workers (which
 # inherit the environment) know the flags are the suite's and not their caller's choice.
 _SUITE_ADDED_FLAGS = "DIFFCAPTURE_SUITE_XLA_FLAGS"
@@ -40,7 +41,7 @@ def _flag_name(flag: str) -> str:
 
 def _use_suite_xla_flags() -> bool:
     """Adds SUITE_XLA_FLAGS to XLA_FLAGS before JAX starts its CPU backend, unless
-    XLA_FLAGS already sets either of them or the installed XLA does not know them (an
+    XLA_FLAGS already sets any of them or the installed XLA does not know them (an
     unknown flag aborts XLA, so a subprocess asks first). True if the suite's flags are
     in force."""
     if os.environ.get(_SUITE_ADDED_FLAGS) == "1":
