@@ -26,12 +26,17 @@ def _shade(colour, k: int, n: int):
     return tuple(rgb * (1 + f) if f < 0 else rgb + (1 - rgb) * f)
 
 
+def _runs(entries: list[dict]) -> Counter:
+    """How many entries each (space, method) has: more than one means repeats (seeds)."""
+    return Counter((e["space"], e["method"]) for e in entries)
+
+
 def entry_labels(entries: list[dict]) -> list[str]:
     """The label of each search entry (a dict with "space", "method" and "seed"):
     "space: method", with ", seed S" where that space and method occur more than once.
     One rule for the figure's lines, the Monte-Carlo names and the summary lines of
     `benchmarks/robust_tuning.py`, so that they always agree."""
-    runs = Counter((e["space"], e["method"]) for e in entries)
+    runs = _runs(entries)
     return [f"{e['space']}: {e['method']}"
             + (f", seed {e['seed']}" if runs[e["space"], e["method"]] > 1 else "")
             for e in entries]
@@ -52,7 +57,7 @@ def plot_search_traces(methods: list[dict], path: str | Path, budget_s: float | 
     styles = dict(zip(spaces, ("-", "--", ":", "-.")))
     names = sorted({m["method"] for m in methods})
     colours = dict(zip(names, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
-    runs = Counter((m["space"], m["method"]) for m in methods)
+    runs = _runs(methods)  # the repeats that entry_labels names by seed
     seen: Counter = Counter()
     for m, label in zip(methods, entry_labels(methods)):
         run = (m["space"], m["method"])
