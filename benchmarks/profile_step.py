@@ -54,6 +54,9 @@ def parse_args(argv=None):
                    "the rollout timing")
     p.add_argument("--trace", action="store_true", help="profiler trace of the rollout")
     p.add_argument("--trace-steps", type=int, default=100)
+    p.add_argument("--set", action="append", default=[], dest="overrides",
+                   metavar="SECTION.KEY=VALUE",
+                   help="scenario override, e.g. simulation.dynamics=fused (repeatable)")
     p.add_argument("--tag", default="", help="suffix of the result file name")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
                    help="directory (file named after device and date) or a .json file")
@@ -192,11 +195,11 @@ def main(argv=None):
     import mujoco
     from importlib import metadata
 
-    from diffcapture import (Rollout, Scenario, TargetInitialState, build_model, make_gains,
-                             step_stages)
+    from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
+                             build_model, make_gains, step_stages)
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    s = Scenario()
+    s = apply_overrides(Scenario(), args.overrides)
     bundle = build_model(s)
     dev = jax.devices()[0]
     host = {"device_kind": dev.device_kind, "platform": dev.platform,
@@ -288,7 +291,8 @@ def main(argv=None):
     result = {"host": host,
               "config": {"dtype": args.dtype, "scenario": "default (paper controller, "
                          "penalty contact)", "batch": 1, "steps": args.steps,
-                         "repeats": args.repeats},
+                         "repeats": args.repeats, "overrides": list(args.overrides),
+                         "dynamics": s.simulation.dynamics},
               "step": {k: step_row[k] for k in ("fusions", "kernels", "custom_calls",
                                                 "while_loops", "us_per_step")},
               "stages": stages, "rollout": rollouts, "trace": trace}

@@ -32,12 +32,16 @@ def main() -> None:
     ap.add_argument("--map", nargs=2, type=int, default=[100, 100], metavar=("SPEEDS", "RATES"))
     ap.add_argument("--duration", type=float, default=None, help="simulated s (default 60)")
     ap.add_argument("--max-batch", type=int, default=None)
+    ap.add_argument("--set", action="append", default=[], dest="overrides",
+                    metavar="SECTION.KEY=VALUE",
+                    help="scenario override, e.g. simulation.dynamics=fused (repeatable)")
+    ap.add_argument("--tag", default="", help="suffix of the result file name")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args()
-    from diffcapture import (Scenario, fine_layout, run_applicability, run_environment,
-                             run_grid, scenario_gains, table2_grid)
+    from diffcapture import (Scenario, apply_overrides, fine_layout, run_applicability,
+                             run_environment, run_grid, scenario_gains, table2_grid)
 
-    scenario = Scenario()
+    scenario = apply_overrides(Scenario(), args.overrides)
     grid = table2_grid(scenario)
     res = {}
     first, second, t_first, t_second = timed_twice(
@@ -66,11 +70,14 @@ def main() -> None:
     dev = jax.devices()[0]
     out = {"benchmark": "sweep speed: Table 2 grid and applicability map",
            **run_environment(),
-           "dt_s": scenario.simulation.dt,
+           "dt_s": scenario.simulation.dt, "overrides": list(args.overrides),
+           "dynamics": scenario.simulation.dynamics,
            "duration_s": args.duration or scenario.simulation.duration, **res}
     path = Path(args.out)
     path.mkdir(parents=True, exist_ok=True)
-    name = path / f"sweep_speed-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}.json"
+    tag = f"-{args.tag}" if args.tag else ""
+    name = path / (f"sweep_speed-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
+                   f"{tag}.json")
     name.write_text(json.dumps(out, indent=1))
     print(f"wrote {name}")
 

@@ -66,6 +66,9 @@ def parse_args(argv=None):
     p.add_argument("--baseline-steps", type=int, default=0,
                    help="steps per process of the numpy + C MuJoCo baseline (0: skip)")
     p.add_argument("--baseline-procs", type=int, default=0, help="0: one per CPU")
+    p.add_argument("--set", action="append", default=[], dest="overrides",
+                   metavar="SECTION.KEY=VALUE",
+                   help="scenario override, e.g. simulation.dynamics=fused (repeatable)")
     p.add_argument("--tag", default="", help="suffix of the result file name")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
                    help="directory (file named after device and date) or a .json file")
@@ -140,12 +143,13 @@ def main(argv=None):
     import numpy as np
     with contextlib.redirect_stdout(io.StringIO()):
         from mujoco import mjx
-    from diffcapture import (Rollout, Scenario, TargetInitialState, build_model,
-                             forward_value_and_grad, initial_state, make_gains,
-                             make_template, physics_step, scenario_to_dict, simulate)
+    from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
+                             build_model, forward_value_and_grad, initial_state,
+                             make_gains, make_template, physics_step, scenario_to_dict,
+                             simulate)
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    s = Scenario()
+    s = apply_overrides(Scenario(), args.overrides)
     s = s.replace(controller=dataclasses.replace(s.controller, period_steps=args.period_steps))
     if args.dt:
         s = s.replace(simulation=dataclasses.replace(s.simulation, dt=args.dt))
@@ -156,7 +160,8 @@ def main(argv=None):
               "matmul_precision": args.matmul_precision if args.dtype == "float32" else "n/a",
               "controller_period_steps": args.period_steps, "dt": dt, "steps": args.steps,
               "repeats": args.repeats, "scenario": "default (paper controller, penalty "
-              "contact, dt = %g s)" % dt}
+              "contact, dt = %g s)" % dt, "overrides": list(args.overrides),
+              "dynamics": s.simulation.dynamics}
     print(f"device {host['device_kind']} ({host['platform']}), {args.dtype}, matmul "
           f"{config['matmul_precision']}, period {args.period_steps}", flush=True)
 

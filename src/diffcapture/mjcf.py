@@ -13,6 +13,7 @@ target); the desired values of Eqs. 5 and 7 are then all zero.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -67,6 +68,13 @@ class ModelBundle:
     @property
     def nv(self) -> int:
         return int(self.mj_model.nv)
+
+    @functools.cached_property
+    def planar_tree(self):
+        """The model's structure for the fused dynamics (`planar.planar_tree`; raises
+        ValueError, naming why, for a model it does not cover)."""
+        from diffcapture.planar import planar_tree
+        return planar_tree(self.mj_model)
 
 
 def _f(*values: float) -> str:

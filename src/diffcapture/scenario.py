@@ -357,12 +357,20 @@ class Simulation:
     - `duration` 60 s (Section 4).
     - `chunk_steps`: steps per jitted chunk; memory is bounded by one chunk.
     - `log_every`: steps between logged samples when signals are logged for figures.
+    - `dynamics`: which implementation computes the smooth dynamics of a step.
+      "mjx" (default): MJX's own stages (kinematics, com_pos, crb, com_vel, passive,
+      rne, Euler), the reference that the gradients of this package are taken
+      through. "fused": the same quantities for this planar tree written as scalar
+      arithmetic that XLA fuses into a few kernels (`diffcapture.planar`), equal to
+      MJX's at float64 rounding and several times faster on a GPU at small batch;
+      it refuses models it does not cover (MuJoCo's contacts, `contact.law = "mjx"`).
     """
 
     dt: float = 2.0e-3
     duration: float = 60.0
     chunk_steps: int = 2000
     log_every: int = 50
+    dynamics: str = "mjx"
 
 
 @dataclass(frozen=True)
@@ -690,6 +698,10 @@ def validate(s: Scenario) -> None:
     check_duration("simulation.duration", sim.duration, sim.dt)
     for name in ("chunk_steps", "log_every"):
         _integer(f"simulation.{name}", getattr(sim, name), 1, MAX_STEP_COUNT)
+    _choice("simulation.dynamics", sim.dynamics, ("mjx", "fused"))
+    require(not (sim.dynamics == "fused" and s.contact.law == "mjx"), "simulation.dynamics",
+            '"mjx" while contact.law = "mjx" (the fused dynamics has no MuJoCo contacts)',
+            sim.dynamics)
     r = s.requirements
     for f_ in dataclasses.fields(r):
         if f_.name == "judge_actuators":

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from diffcapture import contact as contact_law
+from diffcapture import planar
 from diffcapture.actuation import actuator_loads, delayed, lagged, saturate, static_flags
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import Gains, control_inputs, controls
@@ -64,10 +65,19 @@ def _shares_euler_factorisation(plant: Plant, template: mjx.Data) -> bool:
     return not has_constraint_rows(template) and euler_factorises(plant.model)
 
 
-def _data_at(plant: Plant, template: mjx.Data, state: SimState) -> mjx.Data:
+def _fused(bundle: ModelBundle) -> bool:
+    """Whether the step's smooth dynamics is `planar`'s fused one (simulation.dynamics)."""
+    return bundle.scenario.simulation.dynamics == "fused"
+
+
+def _data_at(bundle: ModelBundle, plant: Plant, template: mjx.Data,
+             state: SimState) -> mjx.Data:
     """Position and velocity stages of MJX forward dynamics at the state (without the
-    factorisation of M where Euler factorises M + dt D anyway)."""
+    factorisation of M where Euler factorises M + dt D anyway), or the fused planar
+    equivalent (`simulation.dynamics`)."""
     m = plant.model
+    if _fused(bundle):
+        return planar.data_at(bundle.planar_tree, m, template, state.qpos, state.qvel)
     d = template.replace(qpos=state.qpos, qvel=state.qvel)
     if _shares_euler_factorisation(plant, template):
         for name in POSITION_STAGES:
@@ -92,6 +102,11 @@ def _finish_step(bundle: ModelBundle, plant: Plant, d: mjx.Data, ctrl, xfrc) -> 
     for body in (*(int(b) for b in lay.plate_bodies), int(lay.target_body)):
         qfrc = qfrc + wrench_to_qfrc(bundle.mj_model, d, body, xfrc[body, :3], xfrc[body, 3:])
     d = d.replace(ctrl=ctrl, qfrc_applied=qfrc)
+    if _fused(bundle):
+        tree = bundle.planar_tree
+        d = d.replace(qfrc_actuator=planar.actuator_force(tree, m, d, ctrl))
+        qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
+        return planar.euler(tree, m, d, qfrc_smooth)
     d = mjx.fwd_actuation(m, d)
     qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + d.qfrc_applied
     if _shares_euler_factorisation(plant, d):
@@ -156,7 +171,7 @@ def physics_step(bundle, template, gains: Gains, state: SimState, update_control
     `state.step`.
     """
     plant = plant or scenario_plant(bundle)
-    d = _data_at(plant, template, state)
+    d = _data_at(bundle, plant, template, state)
     xfrc, plate_forces, gaps = _contact(bundle, plant, d)
     if isinstance(update_control, bool):
         command = (controls(gains, control_inputs(bundle, d, plant, state.step), bundle,
