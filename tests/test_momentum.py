@@ -78,11 +78,13 @@ def _momentum(m: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray):
     return np.array(P), np.array(L)
 
 
-@pytest.fixture(scope="module")
-def free_floating(scenario):
-    """The default scenario with the base thrusters off."""
-    return dataclasses.replace(scenario, controller=dataclasses.replace(
-        scenario.controller, base_thrusters=False))
+@pytest.fixture(scope="module", params=["mjx", "fused"])
+def free_floating(scenario, request):
+    """The default scenario with the base thrusters off, with MJX's dynamics and with
+    the fused planar one (simulation.dynamics)."""
+    return dataclasses.replace(
+        scenario, controller=dataclasses.replace(scenario.controller, base_thrusters=False),
+        simulation=dataclasses.replace(scenario.simulation, dynamics=request.param))
 
 
 @pytest.fixture(scope="module")

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 from diffcapture.mjx_compat import mjx
+from diffcapture.planar_tree import planar_tree
 
 from diffcapture.scenario import Scenario
 
@@ -71,9 +72,8 @@ class ModelBundle:
 
     @functools.cached_property
     def planar_tree(self):
-        """The model's structure for the fused dynamics (`planar.planar_tree`; raises
-        ValueError, naming why, for a model it does not cover)."""
-        from diffcapture.planar import planar_tree
+        """The model's structure for the fused dynamics (`planar_tree.planar_tree`;
+        raises ValueError, naming why, for a model it does not cover)."""
         return planar_tree(self.mj_model)
 
 

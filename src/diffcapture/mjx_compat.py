@@ -17,7 +17,10 @@ Relied on, beyond the public API:
   order), so the step can leave out the mass-matrix factorisation where Euler's implicit
   damping factorises M + dt D anyway, and the profiler can time each sub-stage;
 - `euler_factorises(m)`: whether `mjx.euler` factorises M + dt D itself (implicit joint
-  damping on), decided from the model's flags at trace time.
+  damping on), decided from the model's flags at trace time;
+- `dense_mass_matrix(mj_model)` and `with_mass_matrix(d, M)`: whether MJX keeps the
+  model's joint-space inertia dense, and the data with that dense matrix written where
+  `mjx.full_m` and MJX's stages read it (the fused planar dynamics, `planar`).
 """
 
 from __future__ import annotations
@@ -32,9 +35,11 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco.mjx._src import collision_driver as _collision_driver
     from mujoco.mjx._src import constraint as _constraint
     from mujoco.mjx._src import smooth as _smooth
+    from mujoco.mjx._src import support as _support
 
 __all__ = ["mjx", "solve_m", "has_constraint_rows", "constraint_rows", "check_mjx",
-           "POSITION_STAGES", "position_stage", "euler_factorises"]
+           "POSITION_STAGES", "position_stage", "euler_factorises", "dense_mass_matrix",
+           "with_mass_matrix"]
 
 # mjx.fwd_position, stage by stage, in MJX's order: (name, module, attribute).
 _POSITION_SOURCES = (
@@ -67,6 +72,16 @@ def euler_factorises(m: mjx.Model) -> bool:
     M + dt D and solves qfrc_smooth + qfrc_constraint with it (so it never reads d.qacc
     nor the factorisation of M from the position stage)."""
     return not (int(m.opt.disableflags) & int(mjx.DisableBit.EULERDAMP))
+
+
+def dense_mass_matrix(mj_model) -> bool:
+    """True when MJX stores this model's mass matrix as a dense (nv, nv) array."""
+    return not _support.is_sparse(mj_model)
+
+
+def with_mass_matrix(d: mjx.Data, M) -> mjx.Data:
+    """d with the dense mass matrix M (nv, nv) where MJX keeps it (dense models only)."""
+    return d.tree_replace({"_impl.M": M})
 
 
 def _impl(d: mjx.Data):
@@ -112,7 +127,13 @@ def check_mjx(m: mjx.Model, d: mjx.Data) -> None:
         raise RuntimeError(f"{where}: mjx.euler no longer factorises M + dt D under "
                            "EULERDAMP; diffcapture.mjx_compat.euler_factorises needs "
                            "a new rule")
+    if not callable(getattr(_support, "is_sparse", None)):
+        raise RuntimeError(f"{where}: mujoco.mjx._src.support.is_sparse is gone; "
+                           "diffcapture.mjx_compat.dense_mass_matrix needs a new source")
     impl = getattr(d, "_impl", None)
+    if not hasattr(impl, "M"):
+        raise RuntimeError(f"{where}: mjx.Data._impl.M is gone; "
+                           "diffcapture.mjx_compat.with_mass_matrix needs a new source")
     for name in ("efc_J", "efc_force", "contact"):
         if not hasattr(impl, name):
             raise RuntimeError(f"{where}: mjx.Data._impl.{name} is gone; "

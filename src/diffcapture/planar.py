@@ -26,10 +26,9 @@ velocity of the reference point; a spatial inertia about that point to (m, hx, h
 mass, first moment m (c - p) and the moment of inertia about z. The out-of-plane parts
 that MJX also carries multiply zeros here.
 
-Checked against MJX's stages and against C MuJoCo, field by field and over rollouts, at
-float64 rounding (tests/test_planar.py); gradients through it against finite
-differences. `planar_tree` refuses, naming the reason, any model that is not such a
-tree. Which implementation a rollout uses is `simulation.dynamics` of the scenario.
+Checked against MJX's stages and C MuJoCo, field by field and over rollouts, at float64
+rounding, and its gradients against finite differences (tests/test_planar.py).
+`planar_tree` refuses any other model; `simulation.dynamics` chooses the implementation.
 """
 
 from __future__ import annotations
@@ -39,149 +38,11 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 
-from diffcapture.mjx_compat import mjx
+from diffcapture.mjx_compat import mjx, with_mass_matrix
+from diffcapture.planar_tree import PlanarTree
 
-_HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
-_SLIDE = int(mujoco.mjtJoint.mjJNT_SLIDE)
 _MINVAL = mujoco.mjMINVAL
-
-
-@dataclass(frozen=True)
-class Joint:
-    """One hinge (about +-z) or slide (in the x-y plane) joint of a body."""
-
-    index: int
-    hinge: bool
-    qpos: int  # address in qpos
-    dof: int  # address in qvel
-
-
-@dataclass(frozen=True)
-class Actuator:
-    """A motor: on a joint (`dof`) or on a site (`site`, force and torque in its frame)."""
-
-    dof: int | None
-    site: int | None
-
-
-@dataclass(frozen=True)
-class PlanarTree:
-    """The static structure of a planar model: what the unrolled arithmetic loops over.
-
-    Bodies are in MuJoCo's order (a parent before its children); `chain[b]` lists the
-    dofs that move body b, root first and in joint order within a body; `dof_joint[i]`
-    is the joint of dof i.
-    """
-
-    nbody: int
-    nv: int
-    parent: tuple[int, ...]
-    root: tuple[int, ...]
-    joints: tuple[tuple[Joint, ...], ...]
-    chain: tuple[tuple[int, ...], ...]
-    dof_body: tuple[int, ...]
-    dof_joint: tuple[Joint, ...]
-    site_body: tuple[int, ...]
-    actuators: tuple[Actuator, ...]
-    spring_on: bool
-    damper_on: bool
-    gravity_on: bool
-    eulerdamp_on: bool
-
-
-def _about_z(quats: np.ndarray) -> bool:
-    return bool(np.all(np.abs(np.asarray(quats)[:, 1:3]) == 0.0))
-
-
-def planar_tree(mj_model: mujoco.MjModel) -> PlanarTree:
-    """The structure of `mj_model`, or ValueError naming what makes it not a planar tree
-    that this module computes exactly (a joint type or axis, a rotated frame, a
-    constraint, an actuator kind, an integrator)."""
-    m = mj_model
-
-    def refuse(why: str):
-        raise ValueError(f"simulation.dynamics = 'fused' needs a planar tree: {why}; "
-                         "use simulation.dynamics = 'mjx'")
-
-    if m.opt.integrator != int(mujoco.mjtIntegrator.mjINT_EULER):
-        refuse("the integrator is not Euler")
-    for j in range(m.njnt):
-        t, axis = int(m.jnt_type[j]), np.asarray(m.jnt_axis[j])
-        if t == _HINGE and not (axis[0] == 0 and axis[1] == 0 and abs(axis[2]) == 1):
-            refuse(f"hinge joint {j} does not turn about z (axis {axis.tolist()})")
-        if t == _SLIDE and axis[2] != 0:
-            refuse(f"slide joint {j} leaves the x-y plane (axis {axis.tolist()})")
-        if t not in (_HINGE, _SLIDE):
-            refuse(f"joint {j} is neither a hinge nor a slide")
-        if m.jnt_limited[j] or m.jnt_actfrclimited[j]:
-            refuse(f"joint {j} has a range or an actuator force limit")
-    for name, quats in (("body_quat", m.body_quat), ("body_iquat", m.body_iquat),
-                        ("site_quat", m.site_quat)):
-        if len(quats) and not _about_z(quats):
-            refuse(f"a {name} turns about an axis other than z")
-    for name, count in (("equality constraints", m.neq), ("tendons", m.ntendon),
-                        ("mocap bodies", m.nmocap), ("activations", m.na)):
-        if count:
-            refuse(f"the model has {name}")
-    if not (m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_CONTACT)):
-        if m.npair or (np.any(m.geom_contype) and np.any(m.geom_conaffinity)):
-            refuse("MuJoCo's contacts are on (contact.law = 'mjx')")
-    if np.any(m.body_gravcomp != 0):
-        refuse("a body has gravity compensation")
-    if m.opt.density or m.opt.viscosity:
-        refuse("the fluid model is on")
-    actuators = []
-    for a in range(m.nu):
-        trn, target = int(m.actuator_trntype[a]), int(m.actuator_trnid[a, 0])
-        motor = (m.actuator_dyntype[a] == int(mujoco.mjtDyn.mjDYN_NONE)
-                 and m.actuator_gaintype[a] == int(mujoco.mjtGain.mjGAIN_FIXED)
-                 and m.actuator_biastype[a] == int(mujoco.mjtBias.mjBIAS_NONE))
-        if not motor or m.actuator_ctrllimited[a] or m.actuator_forcelimited[a]:
-            refuse(f"actuator {a} is not an unlimited motor")
-        if trn == int(mujoco.mjtTrn.mjTRN_JOINT):
-            actuators.append(Actuator(dof=int(m.jnt_dofadr[target]), site=None))
-        elif trn == int(mujoco.mjtTrn.mjTRN_SITE) and m.actuator_trnid[a, 1] == -1:
-            actuators.append(Actuator(dof=None, site=target))
-        else:
-            refuse(f"actuator {a} acts neither on a joint nor on one site")
-    if mjx_sparse(m):
-        refuse("MJX would keep a sparse mass matrix for it")
-
-    joints: list[list[Joint]] = [[] for _ in range(m.nbody)]
-    for j in range(m.njnt):
-        joints[int(m.jnt_bodyid[j])].append(Joint(
-            index=j, hinge=int(m.jnt_type[j]) == _HINGE, qpos=int(m.jnt_qposadr[j]),
-            dof=int(m.jnt_dofadr[j])))
-    parent = tuple(int(p) for p in m.body_parentid)
-    chain: list[tuple[int, ...]] = [()]
-    for b in range(1, m.nbody):
-        if parent[b] >= b:
-            refuse("a body comes before its parent")
-        chain.append(chain[parent[b]] + tuple(jt.dof for jt in joints[b]))
-    dof_joint = [None] * m.nv
-    for body_joints in joints:
-        for jt in body_joints:
-            dof_joint[jt.dof] = jt
-    flags = int(m.opt.disableflags)
-    return PlanarTree(
-        nbody=int(m.nbody), nv=int(m.nv), parent=parent,
-        root=tuple(int(r) for r in m.body_rootid),
-        joints=tuple(tuple(js) for js in joints), chain=tuple(chain),
-        dof_body=tuple(int(b) for b in m.dof_bodyid), dof_joint=tuple(dof_joint),
-        site_body=tuple(int(b) for b in m.site_bodyid), actuators=tuple(actuators),
-        spring_on=not flags & int(mujoco.mjtDisableBit.mjDSBL_SPRING),
-        damper_on=not flags & int(mujoco.mjtDisableBit.mjDSBL_DAMPER),
-        gravity_on=not flags & int(mujoco.mjtDisableBit.mjDSBL_GRAVITY),
-        eulerdamp_on=not flags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP))
-
-
-def mjx_sparse(mj_model: mujoco.MjModel) -> bool:
-    """Whether MJX stores this model's mass matrix sparse (then `_impl.M` is not the
-    dense matrix this module writes)."""
-    from mujoco.mjx._src import support
-    return bool(support.is_sparse(mj_model))
 
 
 # --- planar arithmetic on pairs of scalars -------------------------------------------
@@ -392,10 +253,6 @@ def _passive(tree: PlanarTree, m: mjx.Model, qpos, qvel, dt):
     return out
 
 
-def _stack3(vs, zero):
-    return jnp.stack([jnp.stack([v[0], v[1], zero]) for v in vs])
-
-
 def _spatial(vs, zero):
     """(w, vx, vy) triples as MJX's (n, 6) spatial vectors [angular; linear]."""
     return jnp.stack([jnp.stack([zero, zero, v[0], v[1], v[2], zero]) for v in vs])
@@ -443,7 +300,7 @@ def data_at(tree: PlanarTree, m: mjx.Model, template: mjx.Data, qpos: jax.Array,
     if tree.site_body:
         d = d.replace(site_xpos=xyz(site_xy, site_z),
                       site_xmat=jnp.stack([_mat(q, zero, one) for q in site_q]))
-    return d.tree_replace({"_impl.M": dense})
+    return with_mass_matrix(d, dense)
 
 
 def actuator_force(tree: PlanarTree, m: mjx.Model, d: mjx.Data, ctrl: jax.Array):
@@ -525,7 +382,7 @@ def euler(tree: PlanarTree, m: mjx.Model, d: mjx.Data, qfrc_smooth: jax.Array) -
     EULERDAMP), then qvel += dt qacc and qpos += dt qvel (hinges and slides)."""
     dt_ = d.qpos.dtype
     h = jnp.asarray(m.opt.timestep, dt_)
-    M = d._impl.M
+    M = mjx.full_m(m, d)
     damping = m.dof_damping.astype(dt_)
     A = {}
     for i in range(tree.nv):
