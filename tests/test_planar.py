@@ -87,21 +87,49 @@ def _varied_model(bundle):
     return physics_plant(bundle, physics).model
 
 
+@pytest.fixture(scope="module")
+def both_stages(bundle):
+    """jit((model, qpos, qvel, ctrl) -> MJX's and the fused results): MJX's data after
+    its position and velocity stages, then actuation and one Euler step, and the
+    fused data_at, actuator_force and euler from the same inputs. One compile serves
+    every state and model (all model leaves as arrays: `_as_arrays`)."""
+    template = loop.make_template(bundle, jnp.float64)
+    tree = bundle.planar_tree
+
+    @jax.jit
+    def run(m, qpos, qvel, ctrl):
+        ref = mjx.fwd_velocity(m, mjx.fwd_position(m, template.replace(qpos=qpos, qvel=qvel)))
+        ref = mjx.fwd_actuation(m, ref.replace(ctrl=ctrl))
+        smooth = ref.qfrc_passive - ref.qfrc_bias + ref.qfrc_actuator
+        ref_step = mjx.euler(m, ref.replace(qfrc_smooth=smooth))
+        got = planar.data_at(tree, m, template, qpos, qvel)
+        got_step = planar.euler(tree, m, got, smooth)
+        return {"ref": ref, "got": got, "ref_step": ref_step, "got_step": got_step,
+                "got_actuator": planar.actuator_force(tree, m, got, ctrl)}
+
+    return lambda m, qpos, qvel, ctrl=None: run(
+        _as_arrays(m), qpos, qvel,
+        jnp.zeros(bundle.mj_model.nu) if ctrl is None else ctrl)
+
+
+def _as_arrays(m):
+    return jax.tree_util.tree_map(jnp.asarray, m)
+
+
 @pytest.mark.parametrize("model", ["scenario", "varied physics"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_position_and_velocity_stages_equal_mjx(bundle, model, seed):
+def test_position_and_velocity_stages_equal_mjx(bundle, both_stages, model, seed):
     """Every field the step reads, and the dense mass matrix, at a random state."""
     m = bundle.mjx_model if model == "scenario" else _varied_model(bundle)
-    template = loop.make_template(bundle, jnp.float64)
     qpos, qvel = _random_state(bundle, seed)
-    want = mjx.fwd_velocity(m, mjx.fwd_position(m, template.replace(qpos=qpos, qvel=qvel)))
-    got = planar.data_at(bundle.planar_tree, m, template, qpos, qvel)
+    out = both_stages(m, qpos, qvel)
+    want, got = out["ref"], out["got"]
     for name in FIELDS:
         _assert_field(getattr(got, name), getattr(want, name), name)
     _assert_field(mjx.full_m(m, got), mjx.full_m(m, want), "M")
 
 
-def test_position_and_velocity_stages_equal_c_mujoco(bundle):
+def test_position_and_velocity_stages_equal_c_mujoco(bundle, both_stages):
     """The same fields from C MuJoCo's mj_forward at the same state."""
     mj = bundle.mj_model
     qpos, qvel = _random_state(bundle, 2)
@@ -110,8 +138,7 @@ def test_position_and_velocity_stages_equal_c_mujoco(bundle):
     mujoco.mj_forward(mj, d)
     M = np.zeros((mj.nv, mj.nv))
     mujoco.mj_fullM(mj, d, M)
-    template = loop.make_template(bundle, jnp.float64)
-    got = planar.data_at(bundle.planar_tree, bundle.mjx_model, template, qpos, qvel)
+    got = both_stages(bundle.mjx_model, qpos, qvel)["got"]
     for name in FIELDS:
         want = getattr(d, name)
         if name.endswith("mat"):
@@ -120,24 +147,15 @@ def test_position_and_velocity_stages_equal_c_mujoco(bundle):
     _assert_field(mjx.full_m(bundle.mjx_model, got), M, "M")
 
 
-def test_actuation_and_euler_equal_mjx(bundle):
+def test_actuation_and_euler_equal_mjx(bundle, both_stages):
     """Motors on joints and on the base's site, then one Euler step with the plates'
     damping implicit, against mjx.fwd_actuation and mjx.euler."""
-    m = bundle.mjx_model
-    template = loop.make_template(bundle, jnp.float64)
     qpos, qvel = _random_state(bundle, 3)
     ctrl = jnp.asarray(20.0 * np.random.default_rng(3).standard_normal(bundle.mj_model.nu))
-    ref = mjx.fwd_velocity(m, mjx.fwd_position(m, template.replace(qpos=qpos, qvel=qvel)))
-    ref = mjx.fwd_actuation(m, ref.replace(ctrl=ctrl))
-    tree = bundle.planar_tree
-    got = planar.data_at(tree, m, template, qpos, qvel)
-    qfrc = planar.actuator_force(tree, m, got, ctrl)
-    _assert_field(qfrc, ref.qfrc_actuator, "qfrc_actuator")
-    smooth = ref.qfrc_passive - ref.qfrc_bias + ref.qfrc_actuator
-    want = mjx.euler(m, ref.replace(qfrc_smooth=smooth))
-    stepped = planar.euler(tree, m, got, smooth)
-    _assert_field(stepped.qvel, want.qvel, "qvel")
-    _assert_field(stepped.qpos, want.qpos, "qpos")
+    out = both_stages(bundle.mjx_model, qpos, qvel, ctrl)
+    _assert_field(out["got_actuator"], out["ref"].qfrc_actuator, "qfrc_actuator")
+    _assert_field(out["got_step"].qvel, out["ref_step"].qvel, "qvel")
+    _assert_field(out["got_step"].qpos, out["ref_step"].qpos, "qpos")
 
 
 @pytest.fixture(scope="module")
@@ -196,10 +214,11 @@ def test_gradient_through_the_fused_dynamics_matches_finite_differences(scenario
         return cost_eq15(acc, scenario, DURATION)[0]
 
     x0 = float(gains.impedance.m_T[0])
-    value, slope = jax.jit(lambda x: jax.jvp(J, (x,), (1.0,)))(x0)
-    f = jax.jit(J)
+    # One compile: the JVP's primal output is J itself, for the differences too.
+    jvp = jax.jit(lambda x: jax.jvp(J, (x,), (1.0,)))
+    _, slope = jvp(x0)
     h = FD_RELATIVE_STEP * x0
-    fd = (float(f(x0 + h)) - float(f(x0 - h))) / (2 * h)
+    fd = (float(jvp(x0 + h)[0]) - float(jvp(x0 - h)[0])) / (2 * h)
     assert math.isfinite(float(slope)) and float(slope) != 0.0
     np.testing.assert_allclose(float(slope), fd, rtol=FD_RTOL)
 
