@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# MJX's stages against the fused planar dynamics (simulation.dynamics) on one GPU, in one
+# go: the step's kernels and latency at batch 1, throughput at batch 65 536, the
+# forward-mode gradient at batch 1 and the Table 2 grid. About 6 minutes on one H100.
+# Usage: bash benchmarks/gpu_dynamics.sh OUT_DIR
+set -u
+out=${1:-benchmarks/results}
+mkdir -p "$out"
+export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} PYTHONUNBUFFERED=1
+export JAX_DEFAULT_MATMUL_PRECISION=${JAX_DEFAULT_MATMUL_PRECISION:-highest}
+nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
+for dyn in fused mjx; do
+  python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 \
+    --set simulation.dynamics=$dyn --tag dynamics-$dyn --out "$out" 2>&1 | tail -3
+done
+for dyn in fused mjx; do
+  python3 benchmarks/throughput.py --batches 1,65536 --steps 1000 --repeats 3 \
+    --gradient-batches 1 --gradient-modes forward --gradient-steps 1000 \
+    --set simulation.dynamics=$dyn --tag dynamics-$dyn --out "$out" 2>&1 | tail -4
+  python3 benchmarks/sweep_speed.py --map 10 10 --set simulation.dynamics=$dyn \
+    --tag dynamics-$dyn --out "$out" 2>&1 | tail -3
+done
