@@ -74,6 +74,7 @@ def xla_defaults_environment() -> dict[str, str]:
 
 
 import jax  # noqa: E402  (after XLA_FLAGS is settled)
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -95,6 +96,17 @@ FREE_SPACE_GAP = 5.0  # m
 # whole number of log samples (Simulation.log_every steps) at dt = 1 or 2 ms.
 SHORT_DURATION = 0.3  # s
 SHORT_CHUNK_STEPS = 50
+
+
+def assert_close(a, b, what: str, rtol: float, floor: float) -> None:
+    """|a - b| <= rtol |b| + floor elementwise, non-finite values of b matched exactly;
+    the message names the first element beyond the bound and both values."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    allowed = rtol * np.abs(b) + floor
+    diff = np.where(np.isfinite(b), np.abs(a - b), np.where(a == b, 0.0, np.inf))
+    worst = int(np.argmax(diff - allowed))
+    assert np.all(diff <= allowed), (f"{what}[{worst}]: {a.flat[worst]!r} against "
+                                     f"{b.flat[worst]!r}")
 
 
 @pytest.fixture(scope="session")

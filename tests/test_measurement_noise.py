@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import assert_close
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import make_gains, stack_gains
 from diffcapture.cost import cost_eq15
@@ -84,10 +85,7 @@ def _pick(tree, i):
 
 
 def _close(a, b, what):
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    allowed = BATCH_VS_SCENARIO_RTOL * np.abs(b) + NOISE_FLOOR
-    diff = np.where(np.isfinite(b), np.abs(a - b), np.where(a == b, 0.0, np.inf))
-    assert np.all(diff <= allowed), (what, float(np.max(diff - allowed)))
+    assert_close(a, b, what, BATCH_VS_SCENARIO_RTOL, NOISE_FLOOR)
 
 
 def _identical(a, b):

@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from conftest import assert_close
 from diffcapture import planar
 from diffcapture import step as loop
 from diffcapture.conditions import TargetInitialState
@@ -182,12 +183,7 @@ def rollouts(scenario):
 
 
 def _close(a, b, what):
-    a, b = np.asarray(a, float), np.asarray(b, float)
-    allowed = ROLLOUT_RTOL * np.abs(b) + NOISE_FLOOR
-    diff = np.where(np.isfinite(b), np.abs(a - b), np.where(a == b, 0.0, np.inf))
-    worst = int(np.argmax(diff - allowed))
-    assert np.all(diff <= allowed), (f"{what}[{worst}]: {a.flat[worst]!r} against "
-                                     f"{b.flat[worst]!r}")
+    assert_close(a, b, what, ROLLOUT_RTOL, NOISE_FLOOR)
 
 
 def test_fused_rollout_equals_the_mjx_rollout(rollouts):
