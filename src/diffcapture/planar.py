@@ -1,13 +1,15 @@
-"""MJX's smooth forward dynamics for a planar tree, written as fused scalar arithmetic.
+"""MJX's smooth forward dynamics for a planar tree, written as unrolled scalar arithmetic.
 
 The model is planar (`mjcf`): every hinge turns about z, every slide moves in the x-y
 plane and every body frame is turned about z only. MJX's generic stages walk the body
 tree level by level with gathers and scatters (`scan.body_tree`), so on a GPU one step
-is a chain of about a hundred small kernels whatever its arithmetic (issue 18, the
-profile in docs/benchmarks.md). Here the same quantities are written as scalar
-arithmetic unrolled over this model's bodies and dofs at trace time: no gathers, no
-scatters, no small matrix products, so XLA can fuse the position and velocity stages,
-the mass-matrix factorisation and Euler's step into a few kernels.
+is a chain of about a hundred small kernels (docs/benchmarks.md). Here the same
+quantities are written as scalar arithmetic unrolled over this model's bodies and dofs
+at trace time: no gathers, no scatters, no small matrix products and no library calls,
+which leaves XLA free to fuse the position and velocity stages, the mass-matrix
+factorisation and Euler's step. (The CPU compiler keeps most of it as separate small
+fusions, and the step is about a fifth faster there; the GPU, where the launches cost,
+is measured by benchmarks/gpu_dynamics.sh.)
 
 What it computes, with MJX's definitions and conventions (`mujoco.mjx._src.smooth`,
 `passive`, `forward.euler`), so that the controller and the contact law read the same

@@ -361,9 +361,13 @@ class Simulation:
       "mjx" (default): MJX's own stages (kinematics, com_pos, crb, com_vel, passive,
       rne, Euler), the reference that the gradients of this package are taken
       through. "fused": the same quantities for this planar tree written as scalar
-      arithmetic that XLA fuses into a few kernels (`diffcapture.planar`), equal to
-      MJX's at float64 rounding and several times faster on a GPU at small batch;
-      it refuses models it does not cover (MuJoCo's contacts, `contact.law = "mjx"`).
+      arithmetic unrolled over its bodies (`diffcapture.planar`), without MJX's
+      gathers, scatters and level-by-level passes, which make a GPU step a chain of
+      about 120 kernels; equal to MJX's at float64 rounding, about a fifth faster a
+      step on a CPU at small batch but slower to compile (docs/benchmarks.md); its
+      GPU speed is measured by benchmarks/gpu_dynamics.sh. It refuses models it does
+      not cover (MuJoCo's contacts, `contact.law = "mjx"`). Not the default until it
+      has been measured where it is meant to pay.
     """
 
     dt: float = 2.0e-3
