@@ -8,8 +8,8 @@ quantities are written as scalar arithmetic unrolled over this model's bodies an
 at trace time: no gathers, no scatters, no small matrix products and no library calls,
 which leaves XLA free to fuse the position and velocity stages, the mass-matrix
 factorisation and Euler's step. (The CPU compiler keeps most of it as separate small
-fusions, and the step is about a fifth faster there; the GPU, where the launches cost,
-is measured by benchmarks/gpu_dynamics.sh.)
+fusions and the step is no faster there; reverse-mode gradients through it are much
+slower. The GPU, where launches cost, is measured by benchmarks/gpu_dynamics.sh.)
 
 What it computes, with MJX's definitions and conventions (`mujoco.mjx._src.smooth`,
 `passive`, `forward.euler`), so that the controller and the contact law read the same

@@ -363,11 +363,11 @@ class Simulation:
       through. "fused": the same quantities for this planar tree written as scalar
       arithmetic unrolled over its bodies (`diffcapture.planar`), without MJX's
       gathers, scatters and level-by-level passes, which make a GPU step a chain of
-      about 120 kernels; equal to MJX's at float64 rounding, about a fifth faster a
-      step on a CPU at small batch but slower to compile (docs/benchmarks.md); its
-      GPU speed is measured by benchmarks/gpu_dynamics.sh. It refuses models it does
-      not cover (MuJoCo's contacts, `contact.law = "mjx"`). Not the default until it
-      has been measured where it is meant to pay.
+      about 120 kernels; equal to MJX's at float64 rounding; on a CPU no faster a
+      step, slower to compile, and 14 times slower for reverse-mode gradients
+      (docs/benchmarks.md); its GPU speed is measured by benchmarks/gpu_dynamics.sh.
+      It refuses models it does not cover (MuJoCo's contacts, `contact.law = "mjx"`).
+      Not the default until it has been measured where it is meant to pay.
     """
 
     dt: float = 2.0e-3
