@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -34,9 +35,11 @@ from diffcapture.cost import cost_eq15
 from diffcapture.errors import ScenarioError
 from diffcapture.mjcf import build_model
 from diffcapture.mjx_compat import mjx
-from diffcapture.planar_tree import planar_tree
 from diffcapture.physics import default_physics, physics_plant, replace_physics, stack_physics
+from diffcapture.planar_tree import planar_tree
 from diffcapture.rollout import Rollout, simulate
+from diffcapture.tune import Tuner
+from diffcapture.tune_options import TuneOptions
 
 STATE_RTOL = 1e-12
 ROLLOUT_RTOL = 1e-10
@@ -237,3 +240,15 @@ def test_scenario_refuses_fused_dynamics_with_mujoco_contacts(scenario):
     with pytest.raises(ScenarioError, match="simulation.dynamics"):
         scenario.replace(simulation=dataclasses.replace(scenario.simulation,
                                                         dynamics="warp"))
+
+
+def test_reverse_mode_tuning_through_the_fused_dynamics_warns(scenario):
+    """Reverse mode through the unrolled arithmetic is the slow combination
+    (docs/benchmarks.md): the tuner says so; forward mode and MJX's stages stay quiet."""
+    fused = build_model(_fused(scenario))
+    with pytest.warns(UserWarning, match="reverse-mode gradients"):
+        Tuner(fused, TuneOptions(gradient="reverse"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Tuner(fused, TuneOptions(gradient="forward"))
+        Tuner(build_model(scenario), TuneOptions(gradient="reverse"))

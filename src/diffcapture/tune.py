@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -124,6 +125,11 @@ class Tuner:
                  dtype=None, alpha: float = 1.0, differentiated_s: float | None = None):
         self.bundle = bundle
         self.options = options
+        if options.gradient == "reverse" and bundle.scenario.simulation.dynamics == "fused":
+            warnings.warn("reverse-mode gradients through simulation.dynamics = 'fused' "
+                          "compile for minutes and run about 14 times slower a step than "
+                          "through 'mjx' (docs/benchmarks.md); use the default dynamics "
+                          "or gradient = 'forward'", stacklevel=2)
         self.dtype = dtype or jnp.result_type(float)
         self.space = GainSpace(bundle.scenario.arms.n_arms, options.per_arm,
                                options.tune_base_pd)
