@@ -23,10 +23,9 @@ What it computes, with MJX's definitions and conventions (`mujoco.mjx._src.smoot
 - Euler with implicit joint damping: (M + dt D) qacc = qfrc_smooth, solved by an LDL'
   factorisation in leaf-to-root order, which leaves a tree's sparsity without fill-in.
 
-In the plane a spatial motion reduces to (w, vx, vy): the angular rate about z and the
-velocity of the reference point; a spatial inertia about that point to (m, hx, hy, J):
-mass, first moment m (c - p) and the moment of inertia about z. The out-of-plane parts
-that MJX also carries multiply zeros here.
+In the plane a spatial motion is (w, vx, vy), the rate about z and the velocity of the
+reference point p, and a spatial inertia about p is (m, hx, hy, J): mass, first moment
+m (c - p), moment of inertia about z; MJX's out-of-plane parts multiply zeros here.
 
 Checked against MJX's stages and C MuJoCo, field by field and over rollouts, at float64
 rounding, and its gradients against finite differences (tests/test_planar.py).
@@ -47,8 +46,6 @@ from diffcapture.planar_tree import PlanarTree
 _MINVAL = mujoco.mjMINVAL
 
 
-# --- planar arithmetic on pairs of scalars -------------------------------------------
-
 def _rotate(q, v):
     """Vector v (x, y) turned by the unit quaternion q = (w, z) about the z axis."""
     w, z = q
@@ -67,6 +64,7 @@ def _zcross(w, v):
 
 
 def _mat(q, zero, one):
+    """The 3 x 3 rotation of a quaternion (w, z) about z (MJX's quat_to_mat)."""
     w, z = q
     c, s = w * w - z * z, 2 * w * z
     return jnp.stack([jnp.stack([c, -s, zero]), jnp.stack([s, c, zero]),
@@ -89,6 +87,8 @@ class _Kinematics:
 
 
 def _kinematics(tree: PlanarTree, m: mjx.Model, qpos: jax.Array) -> _Kinematics:
+    """MJX's kinematics and com_pos: each body's frame from its parent's, its joints in
+    MuJoCo's order (anchor at jnt_pos in the current frame; a hinge turns about it)."""
     dt = qpos.dtype
     zero, one = jnp.zeros((), dt), jnp.ones((), dt)
     body_pos, body_quat, body_ipos = (m.body_pos.astype(dt), m.body_quat.astype(dt),
