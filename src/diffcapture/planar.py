@@ -176,23 +176,31 @@ def _inert_mul(inertia, motion):
     return (J * w + hx * vy - hy * vx, mass * vx - w * hy, mass * vy + w * hx)
 
 
-def _mass_matrix(tree: PlanarTree, m: mjx.Model, kin: _Kinematics, inertia, dt):
-    """M as a dict (i, j) -> scalar for i >= j, its structural non-zeros only (crb)."""
-    crb = [None] + [tuple(v) for v in inertia[1:]]
+def _mass_pairs(tree: PlanarTree) -> list[tuple[int, int]]:
+    """(i, j), i >= j, of M's structural non-zeros (MJX's M_colind), in row order."""
+    return [(i, j) for i in range(tree.nv) for j in tree.chain[tree.dof_body[i]] if j <= i]
+
+
+def _sum_into_parents(tree: PlanarTree, per_body: list) -> list:
+    """Each body's tuple plus its descendants' (not the world's): crb, Newton-Euler."""
+    out = list(per_body)
     for b in range(tree.nbody - 1, 1, -1):
         p = tree.parent[b]
         if p > 0:
-            crb[p] = tuple(a + c for a, c in zip(crb[p], crb[b]))
+            out[p] = tuple(a + c for a, c in zip(out[p], out[b]))
+    return out
+
+
+def _mass_matrix(tree: PlanarTree, m: mjx.Model, kin: _Kinematics, inertia, dt):
+    """M as a dict (i, j) -> scalar over `_mass_pairs` (crb)."""
+    crb = _sum_into_parents(tree, inertia)
     armature = m.dof_armature.astype(dt)
     M = {}
-    for i in range(tree.nv):
-        f = _inert_mul(crb[tree.dof_body[i]], kin.cdof[i])
-        for j in tree.chain[tree.dof_body[i]]:
-            if j > i:
-                break
-            v = kin.cdof[j]
-            M[i, j] = f[0] * v[0] + f[1] * v[1] + f[2] * v[2]
-        M[i, i] = M[i, i] + armature[i]
+    for i, j in _mass_pairs(tree):
+        f, v = _inert_mul(crb[tree.dof_body[i]], kin.cdof[i]), kin.cdof[j]
+        M[i, j] = f[0] * v[0] + f[1] * v[1] + f[2] * v[2]
+        if i == j:
+            M[i, i] = M[i, i] + armature[i]
     return M
 
 
@@ -231,10 +239,7 @@ def _bias(tree: PlanarTree, m: mjx.Model, inertia, cvel, cdof, cdof_dot, qvel, d
         h = _inert_mul(inertia[b], cvel[b])
         # + cvel x* (I cvel): torque gains v x f_lin, force gains w z-hat x f_lin
         frc[b] = (f[0] + vx * h[2] - vy * h[1], f[1] - w * h[2], f[2] + w * h[1])
-    for b in range(tree.nbody - 1, 1, -1):
-        p = tree.parent[b]
-        if p > 0:
-            frc[p] = tuple(a + c for a, c in zip(frc[p], frc[b]))
+    frc = _sum_into_parents(tree, frc)
     return [sum(cdof[i][k] * frc[tree.dof_body[i]][k] for k in range(3))
             for i in range(tree.nv)]
 
@@ -286,9 +291,8 @@ def data_at(tree: PlanarTree, m: mjx.Model, template: mjx.Data, qpos: jax.Array,
     def xyz(xy, zs):
         return jnp.stack([jnp.stack([v[0], v[1], w]) for v, w in zip(xy, zs)])
 
-    n = tree.nv
-    dense = jnp.stack([jnp.stack([M[max(i, j), min(i, j)] if (max(i, j), min(i, j)) in M
-                                  else zero for j in range(n)]) for i in range(n)])
+    dense = jnp.stack([jnp.stack([M.get((max(i, j), min(i, j)), zero)
+                                  for j in range(tree.nv)]) for i in range(tree.nv)])
     d = template.replace(
         qpos=qpos, qvel=qvel,
         xpos=xyz(kin.pos, kin.z),
@@ -386,13 +390,9 @@ def euler(tree: PlanarTree, m: mjx.Model, d: mjx.Data, qfrc_smooth: jax.Array) -
     h = jnp.asarray(m.opt.timestep, dt_)
     M = mjx.full_m(m, d)
     damping = m.dof_damping.astype(dt_)
-    A = {}
-    for i in range(tree.nv):
-        for j in tree.chain[tree.dof_body[i]]:
-            if j > i:
-                break
-            A[i, j] = M[i, j]
-        if tree.eulerdamp_on:
+    A = {(i, j): M[i, j] for i, j in _mass_pairs(tree)}
+    if tree.eulerdamp_on:
+        for i in range(tree.nv):
             A[i, i] = A[i, i] + h * damping[i]
     qacc = jnp.stack(_ldl_solve(A, [qfrc_smooth[i] for i in range(tree.nv)], tree.nv))
     qvel = d.qvel + h * qacc
