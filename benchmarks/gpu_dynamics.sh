@@ -4,11 +4,7 @@
 # forward-mode gradient at batch 1 and the Table 2 grid. About 6 minutes on one H100.
 # Usage: bash benchmarks/gpu_dynamics.sh OUT_DIR
 set -u
-out=${1:-benchmarks/results}
-mkdir -p "$out"
-export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} PYTHONUNBUFFERED=1
-export JAX_DEFAULT_MATMUL_PRECISION=${JAX_DEFAULT_MATMUL_PRECISION:-highest}
-nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
+source "$(dirname "$0")/gpu_env.sh"
 for dyn in fused mjx; do
   python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 \
     --set simulation.dynamics=$dyn --tag dynamics-$dyn --out "$out" 2>&1 | tail -3

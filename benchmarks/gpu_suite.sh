@@ -2,11 +2,7 @@
 # The GPU measurements behind README's tables, in one go (about 8 minutes on one H100).
 # Usage: bash benchmarks/gpu_suite.sh OUT_DIR
 set -u
-out=${1:-benchmarks/results}
-mkdir -p "$out"
-export XLA_FLAGS=${XLA_FLAGS:---xla_gpu_triton_gemm_any=true} PYTHONUNBUFFERED=1
-export JAX_DEFAULT_MATMUL_PRECISION=${JAX_DEFAULT_MATMUL_PRECISION:-highest}
-nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
+source "$(dirname "$0")/gpu_env.sh"
 python3 benchmarks/throughput.py --batches 1,32768 --steps 1000 --baseline-steps 0 \
   --tag jacobians --out "$out" 2>&1 | tail -3
 python3 benchmarks/sweep_speed.py --map 100 100 --out "$out" 2>&1 | tail -3
