@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # MJX's stages against the fused planar dynamics (simulation.dynamics) on one GPU, in one
-# go: the step's kernels and latency at batch 1, throughput at batch 65 536, the
-# forward-mode gradient at batch 1 and the Table 2 grid. About 6 minutes on one H100.
+# go: the step's kernels (in the compiled program and in a profiler trace) and latency at
+# batch 1, throughput at batch 65 536, the forward-mode gradient at batch 1 and the
+# Table 2 grid. About 6 minutes on one H100.
 # Usage: bash benchmarks/gpu_dynamics.sh OUT_DIR
 set -u
 source "$(dirname "$0")/gpu_env.sh"
 for dyn in fused mjx; do
-  python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 \
+  python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 --trace \
     --set simulation.dynamics=$dyn --tag dynamics-$dyn --out "$out" 2>&1 | tail -3
 done
 for dyn in fused mjx; do
