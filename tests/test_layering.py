@@ -17,7 +17,7 @@ PACKAGE = ROOT / "src" / "diffcapture"
 
 # Bottom to top. A module may import any module above it in this list, never one below.
 LAYERS = (
-    "errors", "outputs", "pytree", "scenario", "scenario_io", "tune_options",
+    "errors", "outputs", "pytree", "smallmath", "scenario", "scenario_io", "tune_options",
     "mjx_compat", "planar_tree", "mjcf", "jacobians", "planar", "measurement", "physics", "actuation", "contact",
     "control", "signals", "conditions", "envelope", "step", "stages", "rollout",
     "requirements", "cost", "evaluation",

@@ -46,10 +46,12 @@ ROLLOUT_RTOL = 1e-10
 NOISE_FLOOR = 1e-12
 DURATION = 0.12  # s: the plates touch the target at about 0.04 s
 CHUNK = 30
-FD_RELATIVE_STEP = 1e-5
-# Central differences of a smooth function: truncation O(h^2) ~ 1e-10 relative and
-# rounding eps / h ~ 2e-11 relative of J; 1e-6 leaves room for the curvature of 60 steps
-# of contact.
+FD_RELATIVE_STEP = 1e-4
+# Central differences of a smooth function: truncation O(h^2) ~ 1e-8 relative. The
+# rounding of J is not eps: 60 steps of stiff contact (k = 1e6 N/m^1.5) amplify it to a
+# few 1e-12 of J (the differences of J over steps h of 1e-6 to 1e-5 relative scale as
+# 1 / h, with that noise), so the rounding part of the slope is ~ 5e-12 / h ~ 3e-7
+# relative at this step, within 1e-6.
 FD_RTOL = 1e-6
 
 FIELDS = ("xpos", "xquat", "xmat", "xipos", "site_xpos", "site_xmat", "subtree_com",

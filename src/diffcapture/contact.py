@@ -23,11 +23,13 @@ import jax.numpy as jnp
 from diffcapture.jacobians import point_jacobian
 from diffcapture.mjcf import ModelBundle
 from diffcapture.mjx_compat import constraint_rows, mjx
+from diffcapture.smallmath import dot, matvec, smallest, total
 
 
 def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
     """Euclidean norm whose gradient is 0 (not NaN) at the zero vector."""
-    sq = jnp.sum(v * v, axis=axis)
+    v = jnp.moveaxis(v, axis, -1)
+    sq = dot(v, v)
     positive = sq > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
@@ -40,7 +42,7 @@ def cross2(a: jax.Array, b: jax.Array) -> jax.Array:
 def box_corners(center: jax.Array, rot: jax.Array, half: jax.Array) -> jax.Array:
     """The four corners (4, 2) of a rectangle with half extents `half` (2,)."""
     signs = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
-    return center + (signs * half) @ rot.T
+    return center + matvec(rot, signs * half)
 
 
 def point_box_query(p: jax.Array, center: jax.Array, rot: jax.Array, half: jax.Array):
@@ -50,15 +52,15 @@ def point_box_query(p: jax.Array, center: jax.Array, rot: jax.Array, half: jax.A
     face when p is inside (0 outside); normal is that face's outward normal (world);
     signed_distance is the Euclidean distance to the rectangle outside and -depth inside.
     """
-    local = rot.T @ (p - center)
+    local = matvec(rot.T, p - center)
     to_face = half - jnp.abs(local)  # > 0 on both axes iff inside
-    inside = jnp.all(to_face > 0)
+    inside = (to_face[0] > 0) & (to_face[1] > 0)
     axis_is_x = to_face[0] < to_face[1]
     depth_inside = jnp.where(axis_is_x, to_face[0], to_face[1])
     sign = jnp.where(axis_is_x, jnp.sign(local[0]), jnp.sign(local[1]))
     sign = jnp.where(sign == 0, 1.0, sign)
     local_normal = jnp.where(axis_is_x, jnp.array([1.0, 0.0]), jnp.array([0.0, 1.0])) * sign
-    normal = rot @ local_normal
+    normal = matvec(rot, local_normal)
     outside_distance = safe_norm(jnp.maximum(-to_face, 0.0))
     depth = jnp.where(inside, depth_inside, 0.0)
     signed = jnp.where(inside, -depth_inside, outside_distance)
@@ -93,8 +95,8 @@ def _point_contacts(params, points, point_twist, box, box_twist):
                                                        (p - box_twist[2])[0]])
         v_rel = v_p - v_b
         tangent = jnp.array([-normal[1], normal[0]])
-        f_n = impact_normal_force(params, depth, -jnp.dot(v_rel, normal))
-        v_t = jnp.dot(v_rel, tangent)
+        f_n = impact_normal_force(params, depth, -dot(v_rel, normal))
+        v_t = dot(v_rel, tangent)
         f_t = -params.friction * f_n * jnp.tanh(v_t / params.friction_velocity)
         return f_n * normal + f_t * tangent, signed
 
@@ -111,7 +113,7 @@ def _planar_twist(m, d: mjx.Data, body: int):
     """(v_com, omega_z, com) of a body from its Jacobian at the centre of mass."""
     com = d.xipos[body]
     jacp, jacr = point_jacobian(m, d, com, body)
-    return jacp[:, :2].T @ d.qvel, jacr[:, 2] @ d.qvel, com[:2]
+    return matvec(jacp[:, :2].T, d.qvel), dot(jacr[:, 2], d.qvel), com[:2]
 
 
 def penalty_contact(bundle: ModelBundle, d: mjx.Data, params=None):
@@ -155,13 +157,13 @@ def penalty_contact(bundle: ModelBundle, d: mjx.Data, params=None):
         # Wrenches about each body's centre of mass, equal and opposite at each point.
         pts = batch[0].reshape(n, 8, 2)[k]
         f_plate = jnp.concatenate([f_pts[k, 0], -f_pts[k, 1]])
-        f_total = f_plate.sum(0)
-        tau_plate = cross2(pts - p_center, f_plate).sum()
-        tau_target = cross2(pts - t_center, -f_plate).sum()
+        f_total = total(f_plate)
+        tau_plate = total(cross2(pts - p_center, f_plate))
+        tau_target = total(cross2(pts - t_center, -f_plate))
         xfrc = xfrc.at[body, :2].add(f_total).at[body, 5].add(tau_plate)
         xfrc = xfrc.at[lay.target_body, :2].add(-f_total).at[lay.target_body, 5].add(tau_target)
         forces.append(f_total)
-        gaps.append(signed[k].min())
+        gaps.append(smallest(signed[k]))
     return xfrc, jnp.stack(forces), jnp.stack(gaps)
 
 

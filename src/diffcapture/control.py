@@ -26,6 +26,7 @@ from diffcapture.mjx_compat import mjx
 from diffcapture.physics import Plant, scenario_plant
 from diffcapture.pytree import pytree_dataclass
 from diffcapture.scenario import Scenario
+from diffcapture.smallmath import dot, matvec, total
 
 
 @pytree_dataclass
@@ -122,7 +123,7 @@ def last_link_endpoint(bundle: ModelBundle, d: mjx.Data, plant: Plant | None = N
     lay = bundle.layout
     plant = plant or scenario_plant(bundle)
     xy = d.site_xpos[lay.endpoint_sites, :2]
-    angle = (d.qpos[lay.base_dofs[2]] + d.qpos[lay.arm_dofs].sum(-1)
+    angle = (d.qpos[lay.base_dofs[2]] + total(d.qpos[lay.arm_dofs].T)
              + jnp.asarray(plant.last_link_angle, d.qpos.dtype))
     return jnp.concatenate([xy, angle[:, None]], axis=-1)
 
@@ -144,7 +145,7 @@ def endpoint_jacobians(bundle: ModelBundle, d: mjx.Data):
         J = jnp.stack([jacp[:, 0], jacp[:, 1], jacr[:, 2]])
         Jd = jnp.stack([jacp_dot[:, 0], jacp_dot[:, 1], jacr_dot[:, 2]])
         Js.append(J)
-        Jdqs.append(Jd @ d.qvel)
+        Jdqs.append(matvec(Jd, d.qvel))
     return jnp.stack(Js), jnp.stack(Jdqs)
 
 
@@ -169,7 +170,7 @@ def control_inputs(bundle: ModelBundle, d: mjx.Data, plant: Plant | None = None,
     spring_push = d.qfrc_passive[lay.plate_dofs]  # generalized force on the plate slide
     A_el = jnp.concatenate([spring_push[:, None] * axis, jnp.zeros_like(spring_push)[:, None]], -1)
     e_ll, e_B = X - X0, d.qpos[lay.base_dofs]
-    edot_ll, edot_B = J @ d.qvel, d.qvel[lay.base_dofs]
+    edot_ll, edot_B = matvec(J, d.qvel), d.qvel[lay.base_dofs]
     # Measured states: the true ones plus the plant's constant biases (poses) and white
     # noise (poses and velocities); without either (the default) nothing is added. The
     # base attitude that rotates the base forces is the measured one.
@@ -225,9 +226,9 @@ def impedance_qaccs(gains: ImpedanceGains, u: ControlInputs, damping: float) -> 
     A = Mi[..., None] * u.J_ll  # (n_arms, 3, nv)
     rhs = Mi * u.Jdot_qdot + Di * u.edot_ll + Ki * u.e_ll + u.A_el
     eye = jnp.eye(3, dtype=A.dtype)
-    gram = jnp.sum(A[:, :, None, :] * A[:, None, :, :], -1) + (damping**2) * eye
+    gram = dot(A[:, :, None, :], A[:, None, :, :]) + (damping**2) * eye
     y = jax.vmap(solve_sym3)(gram, rhs)  # (n_arms, 3)
-    return -jnp.sum(A * y[..., None], axis=1)
+    return -matvec(jnp.swapaxes(A, 1, 2), y)
 
 
 def _diag3(t: jax.Array, r: jax.Array) -> jax.Array:
@@ -298,7 +299,7 @@ def paper_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.A
     # H Q''_B and every arm's H Q''_k in one product (H is symmetric: rows of Q H).
     qaccs = jnp.concatenate([base_pd_qacc(gains.base_pd, u, lay)[None],
                              impedance_qaccs(gains.impedance, u, damping)])
-    forces = jnp.sum(qaccs[:, None, :] * u.H[None], -1) + bias
+    forces = matvec(u.H, qaccs) + bias
     parts = [base_body_frame(u.base_angle, forces[0, lay.base_dofs])]
     for k in range(bundle.scenario.arms.n_arms):
         parts.append(forces[k + 1, lay.arm_dofs[k]])

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from diffcapture.mjx_compat import mjx
+from diffcapture.smallmath import matvec
 
 
 @functools.lru_cache(maxsize=None)
@@ -67,4 +68,4 @@ def wrench_to_qfrc(mj_model: mujoco.MjModel, d: mjx.Data, body: int, force: jax.
     """Generalized force (nv,) of a force (3,) through the body's centre of mass and a
     torque (3,): what MuJoCo does with one row of xfrc_applied."""
     jacp, jacr = point_jacobian(mj_model, d, d.xipos[body], body)
-    return jacp @ force + jacr @ torque
+    return matvec(jacp, force) + matvec(jacr, torque)

@@ -21,6 +21,7 @@ from diffcapture.mjx_compat import (POSITION_STAGES, euler_factorises, has_const
                                     position_stage, solve_m)
 from diffcapture.physics import Plant, scenario_plant
 from diffcapture.pytree import pytree_dataclass
+from diffcapture.smallmath import every, total
 
 # Beyond these, an environment has left physics (a 60 s capture moves metres, not km).
 DIVERGENCE_SPEED = 1.0e3  # m/s or rad/s on any coordinate
@@ -141,7 +142,7 @@ def _signals(bundle: ModelBundle, d: mjx.Data, plate_forces, gaps, delivered,
         jnp.stack([contact_law.safe_norm(base[:2]), jnp.abs(base[2]),
                    contact_law.safe_norm(tvel[:2]), jnp.abs(tvel[2])]),
         jnp.abs(delivered[:3]),
-        jnp.abs(delivered[3:3 + n * bundle.scenario.arms.n_links]).sum()[None],
+        total(jnp.abs(delivered[3:3 + n * bundle.scenario.arms.n_links]))[None],
         loads,
     ])
 
@@ -186,10 +187,10 @@ def physics_step(bundle, template, gains: Gains, state: SimState, update_control
         plate_forces = contact_law.mjx_contact_plate_forces(bundle, d)
     sig = _signals(bundle, d.replace(qpos=state.qpos, qvel=state.qvel), plate_forces, gaps,
                    delivered, loads)
-    bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel))
-            & (jnp.max(jnp.abs(d.qvel)) < DIVERGENCE_SPEED)
-            & (jnp.max(jnp.abs(d.qpos)) < DIVERGENCE_POSITION)
-            & jnp.all(jnp.isfinite(command)))
+    # NaN and inf compare false, so the bounds flag them as well.
+    bad = ~every(jnp.concatenate([jnp.abs(d.qvel) < DIVERGENCE_SPEED,
+                                  jnp.abs(d.qpos) < DIVERGENCE_POSITION,
+                                  jnp.isfinite(command)]))
     keep = state.diverged | bad
     dt = bundle.scenario.simulation.dt
     t = state.step.astype(state.qpos.dtype) * dt

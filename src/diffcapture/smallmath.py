@@ -1,0 +1,68 @@
+"""Products of small dense arrays written as element-wise multiply-adds.
+
+The step multiplies 2 x 2 rotations, 3 x 14 Jacobians and 14 x 3 Jacobian transposes by
+vectors. Written with `@`, each becomes an XLA dot: on a GPU a kernel of its own (a
+library call or a Triton GEMM) between element-wise fusions, so a step at batch 1 pays a
+launch for every such product. Unrolled over the contracted axis (its length is static
+and at most the model's 14 dofs) the same products are element-wise operations, which
+XLA fuses with their neighbours.
+
+The sum runs in index order, so the result differs from a dot's only by the order of
+rounding: within k * eps * sum |a_j x_j| for a contraction of length k.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def matvec(A: jax.Array, x: jax.Array) -> jax.Array:
+    """A @ x for A (..., n, k) and x (..., k), broadcast over the leading axes: (..., n).
+
+    Unrolled over k (static) as k products and k - 1 additions.
+    """
+    k = A.shape[-1]
+    if x.shape[-1] != k:
+        raise ValueError(f"matvec: A has {k} columns, x has {x.shape[-1]} entries")
+    out = A[..., 0] * x[..., None, 0]
+    for j in range(1, k):
+        out = out + A[..., j] * x[..., None, j]
+    return out
+
+
+def dot(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Sum over the last axis of a * b, (...,), unrolled as in `matvec`."""
+    k = a.shape[-1]
+    if b.shape[-1] != k:
+        raise ValueError(f"dot: lengths {k} and {b.shape[-1]} differ")
+    out = a[..., 0] * b[..., 0]
+    for j in range(1, k):
+        out = out + a[..., j] * b[..., j]
+    return out
+
+
+def total(x: jax.Array) -> jax.Array:
+    """Sum over the leading axis of x (k, ...), unrolled: (...)."""
+    out = x[0]
+    for j in range(1, x.shape[0]):
+        out = out + x[j]
+    return out
+
+
+def smallest(x: jax.Array) -> jax.Array:
+    """The least entry of x, a scalar, as a chain of element-wise minima."""
+    flat = x.reshape(-1)
+    out = flat[0]
+    for j in range(1, flat.shape[0]):
+        out = jnp.minimum(out, flat[j])
+    return out
+
+
+def every(x: jax.Array) -> jax.Array:
+    """Whether every entry of the boolean x is true, as a chain of element-wise ands."""
+    flat = x.reshape(-1)
+    out = flat[0]
+    for j in range(1, flat.shape[0]):
+        out = out & flat[j]
+    return out
