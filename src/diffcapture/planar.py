@@ -7,9 +7,9 @@ is a chain of about a hundred small kernels (docs/benchmarks.md). Here the same
 quantities are written as scalar arithmetic unrolled over this model's bodies and dofs
 at trace time: no gathers, no scatters, no small matrix products and no library calls,
 which leaves XLA free to fuse the position and velocity stages, the mass-matrix
-factorisation and Euler's step. (The CPU compiler keeps most of it as separate small
-fusions and the step is no faster there; reverse-mode gradients through it are much
-slower. The GPU, where launches cost, is measured by benchmarks/gpu_dynamics.sh.)
+factorisation and Euler's step: on a GPU the step falls from about 120 kernels to 45
+(docs/benchmarks.md). The CPU compiler keeps most of it as separate small fusions, so
+the step is no faster there, and reverse-mode gradients through it are much slower.
 
 What it computes, with MJX's definitions and conventions (`mujoco.mjx._src.smooth`,
 `passive`, `forward.euler`), so that the controller and the contact law read the same

@@ -363,11 +363,14 @@ class Simulation:
       through. "fused": the same quantities for this planar tree written as scalar
       arithmetic unrolled over its bodies (`diffcapture.planar`), without MJX's
       gathers, scatters and level-by-level passes, which make a GPU step a chain of
-      about 120 kernels; equal to MJX's at float64 rounding; on a CPU no faster a
-      step, slower to compile, and 14 times slower for reverse-mode gradients
-      (docs/benchmarks.md); its GPU speed is measured by benchmarks/gpu_dynamics.sh.
-      It refuses models it does not cover (MuJoCo's contacts, `contact.law = "mjx"`).
-      Not the default until it has been measured where it is meant to pay.
+      about 120 kernels; equal to MJX's at float64 rounding. On one H200 a batch-1
+      step takes 57 % of MJX's time, a batch of 65 536 a third, the Table 2 grid
+      45 % (docs/benchmarks.md); on a CPU it is no faster a step, slower to compile,
+      and 14 times slower for reverse-mode gradients. So use it for forward sweeps
+      and forward-mode tuning on a GPU. It stays an option, not the default: MJX's
+      stages are the reference the package's gradients go through and the better
+      choice on a CPU. It refuses models it does not cover (MuJoCo's contacts,
+      `contact.law = "mjx"`).
     """
 
     dt: float = 2.0e-3
