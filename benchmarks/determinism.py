@@ -5,6 +5,7 @@ initial states, rolled out several times in one process, compared bit for bit.
     XLA_FLAGS="$XLA_FLAGS --xla_gpu_deterministic_ops=true" \\
         python benchmarks/determinism.py --tag deterministic-ops              # GPU, again
     python benchmarks/determinism.py --sets 2 --duration 2 --tag cpu-scale    # CPU
+    python benchmarks/determinism.py --set simulation.dynamics=fused --tag fused
 
 Why: a search seeded the same way should take the same path. A GPU may sum in a
 different order from one launch to the next (atomic scatter-adds), and a 60 s capture
@@ -40,6 +41,9 @@ def _args(argv=None):
     ap.add_argument("--duration", type=float, default=None,
                     help="simulated seconds (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", action="append", default=[], dest="overrides",
+                    metavar="SECTION.KEY=VALUE",
+                    help="scenario override, e.g. simulation.dynamics=fused (repeatable)")
     ap.add_argument("--tag", default="")
     ap.add_argument("--out", default="benchmarks/results")
     args = ap.parse_args(argv)
@@ -79,11 +83,11 @@ def main(argv=None) -> dict:
     args = _args(argv)
     import jax
 
-    from diffcapture import (Scenario, evaluate, gains_of, make_gains, random_params,
-                             run_batch, run_environment, search_space, table3_layout,
-                             target_states)
+    from diffcapture import (Scenario, apply_overrides, evaluate, gains_of, make_gains,
+                             random_params, run_batch, run_environment, search_space,
+                             table3_layout, target_states)
 
-    scenario = Scenario()
+    scenario = apply_overrides(Scenario(), args.overrides)
     scenario = scenario.replace(actuators=dataclasses.replace(scenario.actuators,
                                                               limits=True))
     space = search_space("impedance+pd", scenario.arms.n_arms)
@@ -109,7 +113,9 @@ def main(argv=None) -> dict:
               "batch": {"gain_sets": args.sets, "space": "impedance+pd",
                         "states": "Table 3 layout (30 cells)", "elements": args.sets * m,
                         "duration_s": args.duration or scenario.simulation.duration,
-                        "actuator_limits": "on", "saturation": "smooth"},
+                        "actuator_limits": "on", "saturation": "smooth",
+                        "overrides": list(args.overrides),
+                        "dynamics": scenario.simulation.dynamics},
               "wall_s": wall_s, "compile_and_first_s": wall_s[0],
               "repeat_s_after_compile": float(np.mean(wall_s[1:])),
               "versus_first_repeat": diffs,

@@ -558,10 +558,14 @@ def test_determinism_benchmark_on_the_cpu_repeats_bit_for_bit(tmp_path):
     (XLA's CPU backend sums in a fixed order) the repeats are identical."""
     import determinism
 
+    # The default dynamics named explicitly: the override reaches the scenario and the
+    # JSON without a second program to compile.
     result = determinism.main(["--sets", "1", "--duration", str(TINY), "--repeats", "2",
-                               "--out", str(tmp_path)])
+                               "--set", "simulation.dynamics=mjx", "--out", str(tmp_path)])
     saved = json.loads(next(tmp_path.glob("determinism-*.json")).read_text())
     assert saved["device"] == result["device"] and "xla_flags" in saved
+    assert saved["batch"]["overrides"] == ["simulation.dynamics=mjx"]
+    assert saved["batch"]["dynamics"] == "mjx"
     assert saved["batch"]["elements"] == 30 and len(saved["wall_s"]) == 2
     if result["platform"] == "cpu":
         assert saved["bitwise_reproducible"]
