@@ -290,7 +290,8 @@ FIELD_DOCS: dict[str, tuple[str, str, str]] = {
                              "choice: 0.1 s at 2 ms [Simulation]"),
     "simulation.dynamics": ("-", "smooth dynamics: \"mjx\" (MJX's stages) or \"fused\" "
                             "(the same for this planar tree, fused)",
-                            "choice: MJX, the gradients' reference [Simulation]"),
+                            "choice: MJX, the gradients' reference; \"fused\" is "
+                            "faster for forward runs on a GPU [Simulation]"),
     "requirements.max_contact_force": ("N", "requirement 1: final contact force at most",
                                        "paper, Section 4.1"),
     "requirements.distance_tolerance": ("m", "requirement 2: plate-target gap at most",

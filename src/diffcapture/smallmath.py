@@ -1,14 +1,18 @@
-"""Products of small dense arrays written as element-wise multiply-adds.
+"""Products and reductions of small arrays written as element-wise operations.
 
 The step multiplies 2 x 2 rotations, 3 x 14 Jacobians and 14 x 3 Jacobian transposes by
-vectors. Written with `@`, each becomes an XLA dot: on a GPU a kernel of its own (a
-library call or a Triton GEMM) between element-wise fusions, so a step at batch 1 pays a
-launch for every such product. Unrolled over the contracted axis (its length is static
-and at most the model's 14 dofs) the same products are element-wise operations, which
-XLA fuses with their neighbours.
+vectors, and sums or takes minima over a few contact points. Written with `@`, `sum` or
+`min`, each becomes an XLA dot or reduction: on a GPU a kernel of its own (a library
+call, a Triton GEMM, a reduction kernel) between element-wise fusions, so a step at
+batch 1 pays a launch for each. Unrolled over the contracted axis (its length is static
+and at most the model's 14 dofs) the same operations are element-wise, and XLA fuses
+them with their neighbours (docs/benchmarks.md).
 
-The sum runs in index order, so the result differs from a dot's only by the order of
-rounding: within k * eps * sum |a_j x_j| for a contraction of length k.
+Sums run in index order, so a result differs from a dot's only by the order of
+rounding: within k * eps * sum |a_j x_j| for a contraction of length k. At a tie,
+`smallest`'s derivative may weight the tied entries differently from `jnp.min`'s (which
+splits it evenly); the minimum has no derivative there, and both are one of its
+subgradients.
 """
 
 from __future__ import annotations
