@@ -11,8 +11,8 @@ them with their neighbours (docs/benchmarks.md).
 Sums run in index order, so a result differs from a dot's only by the order of
 rounding: within k * eps * sum |a_j x_j| for a contraction of length k. At a tie,
 `smallest`'s derivative may weight the tied entries differently from `jnp.min`'s (which
-splits it evenly); the minimum has no derivative there, and both are one of its
-subgradients.
+splits it evenly); the minimum has no derivative there, and both give a convex
+combination of the tied entries' derivatives.
 """
 
 from __future__ import annotations
