@@ -118,7 +118,7 @@ def main(argv=None) -> int:
         "period_steps": s.controller.period_steps,
         "chunk_steps": args.chunk_steps or s.simulation.chunk_steps, "n_steps": n_steps,
         "checkpoint": not args.no_checkpoint, "tuned_parameters": list(space.names),
-        "gradient_mode": args.gradient,
+        "gradient_mode": args.gradient, "dynamics": s.simulation.dynamics,
         "compile_forward_s": compile_forward, "compile_grad_s": compile_grad,
         "forward_s": statistics.median(t_forward), "grad_s": grad_s,
         "forward_runs_s": t_forward, "grad_runs_s": t_grad,
