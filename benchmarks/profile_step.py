@@ -10,7 +10,9 @@ controller's parts, actuation, solve_m, Euler) it reports, from the optimised HL
   kernels      every instruction outside fused computations that does work (fusions,
                custom calls, dots, copies, ...: not parameters, constants, tuples,
                bitcasts or control flow)
-and the time of each stage alone in a `lax.scan` of --steps steps at batch 1 (median of
+and, for the step, each fusion's source modules (from the stack frames XLA keeps in the
+metadata: `fusion_sources`, `fusions_by_modules`), which says which code the kernels
+that remain come from; and the time of each stage alone in a `lax.scan` of --steps steps at batch 1 (median of
 --repeats runs; each step's inputs depend on the previous step's outputs, so nothing is
 hoisted out of the loop; the `null` stage is that harness alone). The chunked rollout
 (`Rollout`, the step with its accumulators) is timed too. With --trace, a profiler trace
@@ -112,10 +114,77 @@ def hlo_counts(text: str) -> dict:
             "kernel_ops": dict(sorted(work.items(), key=lambda kv: -kv[1]))}
 
 
-def compiled_counts(jax, f, args) -> dict:
+def _numbered_table(lines: list[str], title: str) -> dict[int, str]:
+    """{id: rest of line} of one of the tables (FileNames, FunctionNames, FileLocations,
+    StackFrames) that XLA prints after the computations."""
+    table, inside = {}, False
+    for line in lines:
+        if line.strip() == title:
+            inside = True
+        elif inside:
+            row = re.match(r"^\s*(\d+)\s+(.*)$", line)
+            if not row:
+                break
+            table[int(row.group(1))] = row.group(2)
+    return table
+
+
+def fusion_sources(text: str) -> list[dict]:
+    """Which source modules each kernel-launching fusion of the compiled module draws
+    on: for every `fusion` reached from the entry (as `hlo_counts` counts them), the
+    innermost source file of each instruction inside its fused computation, by the
+    stack frames XLA keeps in the metadata. A fusion that draws on several modules
+    (contact.py and control.py, say) merged work across them; one that draws on one
+    module is a piece of that module the compiler kept apart."""
+    lines = text.splitlines()
+    files = {k: v.strip('"').rsplit("/", 1)[-1] for k, v in
+             _numbered_table(lines, "FileNames").items()}
+    locations = {k: int(re.search(r"file_name_id=(\d+)", v).group(1)) for k, v in
+                 _numbered_table(lines, "FileLocations").items()}
+    frames = {k: int(re.search(r"file_location_id=(\d+)", v).group(1)) for k, v in
+              _numbered_table(lines, "StackFrames").items()}
+
+    def module_of(line: str):
+        frame = re.search(r"stack_frame_id=(\d+)", line)
+        if not frame:
+            return None
+        return files.get(locations.get(frames.get(int(frame.group(1)), -1), -1))
+
+    comps, entry = _computations(text)
+    out, seen, todo = [], set(), [entry]
+    while todo:
+        name = todo.pop()
+        if name in seen or name not in comps:
+            continue
+        seen.add(name)
+        for line in comps[name]:
+            match = _INSTR.match(line)
+            if not match:
+                continue
+            todo.extend(re.findall(r"(?:body|condition|to_apply)=%?([\w.\-]+)", line)
+                        if match.group(1) in ("while", "call") else [])
+            called = re.search(r"calls=%?([\w.\-]+)", line)
+            if match.group(1) != "fusion" or not called:
+                continue
+            modules = collections.Counter(
+                m for m in map(module_of, comps.get(called.group(1), [])) if m)
+            out.append({"fusion": line.split("=")[0].strip().removeprefix("ROOT ")
+                        .lstrip("%"), "modules": dict(modules.most_common())})
+    return out
+
+
+def compiled_counts(jax, f, args, sources: bool = False) -> dict:
+    """`hlo_counts` of f compiled for these args, its compile time and, with
+    `sources`, each fusion's source modules and the number of fusions per set of them."""
     t0 = time.perf_counter()
     compiled = jax.jit(f).lower(*args).compile()
-    out = hlo_counts(compiled.as_text())
+    text = compiled.as_text()
+    out = hlo_counts(text)
+    if sources:
+        out["fusion_sources"] = fusion_sources(text)
+        by = collections.Counter("+".join(sorted(x["modules"])) or "(no source)"
+                                 for x in out["fusion_sources"])
+        out["fusions_by_modules"] = dict(by.most_common())
     out["compile_s"] = time.perf_counter() - t0
     return out
 
@@ -215,7 +284,7 @@ def main(argv=None):
     for name, f, fargs in step_stages(bundle, dtype):
         if wanted and name not in wanted and name not in ("null", "null.data", "step"):
             continue
-        counts = compiled_counts(jax, f, fargs)
+        counts = compiled_counts(jax, f, fargs, sources=name == "step")
         timer = scan_timer(jax, jnp, f, fargs, args.steps)
         t, runs = median_time(jax, timer, fargs, args.repeats)
         # The harness's cost depends on the kind of input: MJX data or arrays.
@@ -227,6 +296,9 @@ def main(argv=None):
         print(f"  {name:28s} fusions {row['fusions']:4d}  kernels {row['kernels']:4d}  "
               f"custom calls {row['custom_calls']:3d}  {row['us_per_step']:9.1f} us",
               flush=True)
+        if "fusions_by_modules" in row:
+            print(f"    its fusions by source modules: {row['fusions_by_modules']}",
+                  flush=True)
     # The step as a rollout runs it: under vmap (here a batch of one), which batches
     # every operation (the dots become batched dots, the factorisations batched ones).
     f, fargs = next((f, a) for n, f, a in step_stages(bundle, dtype) if n == "step")

@@ -1,0 +1,32 @@
+"""benchmarks/profile_step.py's reading of compiled HLO: the kernel counts and each
+fusion's source modules, on a small function compiled here (CPU)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+import profile_step  # noqa: E402
+
+
+def _two_fusions_and_a_dot(x):
+    y = jnp.exp(x) * 3.0 + 1.0
+    z = jnp.dot(y, y.T)
+    return jnp.tanh(z) - 2.0 * z
+
+
+def test_every_fusion_is_counted_and_traced_to_this_file():
+    counts = profile_step.compiled_counts(jax, _two_fusions_and_a_dot,
+                                          (jnp.ones((8, 8)),), sources=True)
+    assert counts["fusions"] >= 1
+    assert len(counts["fusion_sources"]) == counts["fusions"]
+    for fusion in counts["fusion_sources"]:
+        assert set(fusion["modules"]) == {Path(__file__).name}, fusion
+    assert counts["fusions_by_modules"] == {Path(__file__).name: counts["fusions"]}
+    # The dot launches too: as a fusion of its own, a dot or a library call.
+    assert counts["kernels"] == sum(counts["kernel_ops"].values()) >= 2
+    assert counts["kernel_ops"].get("fusion", 0) == counts["fusions"]
