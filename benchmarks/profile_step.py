@@ -12,8 +12,8 @@ controller's parts, actuation, solve_m, Euler) it reports, from the optimised HL
                bitcasts or control flow)
 and, for the step, each fusion's source modules (from the stack frames XLA keeps in the
 metadata: `fusion_sources`, `fusions_by_modules`), which says which code the kernels
-that remain come from; and the time of each stage alone in a `lax.scan` of --steps steps at batch 1 (median of
---repeats runs; each step's inputs depend on the previous step's outputs, so nothing is
+that remain come from; and the time of each stage alone in a `lax.scan` of --steps
+steps at batch 1 (median of --repeats runs; each step's inputs depend on the previous step's outputs, so nothing is
 hoisted out of the loop; the `null` stage is that harness alone). The chunked rollout
 (`Rollout`, the step with its accumulators) is timed too. With --trace, a profiler trace
 of --trace-steps rollout steps is written under --out and the device events in it are

@@ -48,10 +48,10 @@ DURATION = 0.12  # s: the plates touch the target at about 0.04 s
 CHUNK = 30
 FD_RELATIVE_STEP = 1e-4
 # Central differences of a smooth function: truncation O(h^2) ~ 1e-8 relative. The
-# rounding of J is not eps: 60 steps of stiff contact (k = 1e6 N/m^1.5) amplify it to a
-# few 1e-12 of J (the differences of J over steps h of 1e-6 to 1e-5 relative scale as
-# 1 / h, with that noise), so the rounding part of the slope is ~ 5e-12 / h ~ 3e-7
-# relative at this step, within 1e-6.
+# rounding of J is not eps: 60 steps of stiff contact (k = 1e6 N/m^1.5) amplify it to
+# about 5e-12 (the differences' error at relative steps of 1e-6 and 1e-5 scales as
+# 1 / h with that noise), so at h = 1e-3 (m_T = 10) it adds about 5e-12 / h = 5e-9 to
+# a slope of 0.017, 3e-7 relative, within 1e-6.
 FD_RTOL = 1e-6
 
 FIELDS = ("xpos", "xquat", "xmat", "xipos", "site_xpos", "site_xmat", "subtree_com",
