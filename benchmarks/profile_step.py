@@ -82,12 +82,10 @@ def _computations(text: str) -> tuple[dict[str, list[str]], str]:
     return comps, entry
 
 
-def hlo_counts(text: str) -> dict:
-    """Fusions, custom calls and work-doing instructions of the computations that run
-    as a sequence of kernels: the entry and what while, conditional and call reach from
-    it (not fused computations nor reducers, whose work is inside one kernel)."""
-    comps, entry = _computations(text)
-    ops = collections.Counter()
+def _launched_instructions(comps: dict[str, list[str]], entry: str):
+    """(opcode, line) of every instruction of the computations that run as a sequence
+    of kernels: the entry and what while, conditional and call reach from it (not fused
+    computations nor reducers, whose work is inside one kernel)."""
     seen, todo = set(), [entry]
     while todo:
         name = todo.pop()
@@ -99,7 +97,7 @@ def hlo_counts(text: str) -> dict:
             if not match:
                 continue
             op = match.group(1)
-            ops[op] += 1
+            yield op, line
             refs = re.findall(r"(?:body|condition|true_computation|false_computation)="
                               r"%?([\w.\-]+)", line)
             branches = re.search(r"branch_computations=\{([^}]*)\}", line)
@@ -108,6 +106,12 @@ def hlo_counts(text: str) -> dict:
             if op == "call":
                 refs += re.findall(r"to_apply=%?([\w.\-]+)", line)
             todo.extend(refs)
+
+
+def hlo_counts(text: str) -> dict:
+    """Fusions, custom calls and work-doing instructions of the computations that run
+    as a sequence of kernels (`_launched_instructions`)."""
+    ops = collections.Counter(op for op, _ in _launched_instructions(*_computations(text)))
     work = {k: v for k, v in ops.items() if k not in _FREE_OPS}
     return {"fusions": ops.get("fusion", 0), "custom_calls": ops.get("custom-call", 0),
             "while_loops": ops.get("while", 0), "kernels": sum(work.values()),
@@ -131,9 +135,9 @@ def _numbered_table(lines: list[str], title: str) -> dict[int, str]:
 
 def fusion_sources(text: str) -> list[dict]:
     """Which source modules each kernel-launching fusion of the compiled module draws
-    on: for every `fusion` reached from the entry (as `hlo_counts` counts them), the
-    innermost source file of each instruction inside its fused computation, by the
-    stack frames XLA keeps in the metadata. A fusion that draws on several modules
+    on: for every `fusion` that `hlo_counts` counts, the innermost source file of each
+    instruction inside its fused computation, by the stack frames XLA keeps in the
+    metadata. A fusion that draws on several modules
     (contact.py and control.py, say) merged work across them; one that draws on one
     module is a piece of that module the compiler kept apart."""
     lines = text.splitlines()
@@ -151,25 +155,15 @@ def fusion_sources(text: str) -> list[dict]:
         return files.get(locations.get(frames.get(int(frame.group(1)), -1), -1))
 
     comps, entry = _computations(text)
-    out, seen, todo = [], set(), [entry]
-    while todo:
-        name = todo.pop()
-        if name in seen or name not in comps:
+    out = []
+    for op, line in _launched_instructions(comps, entry):
+        called = re.search(r"calls=%?([\w.\-]+)", line)
+        if op != "fusion" or not called:
             continue
-        seen.add(name)
-        for line in comps[name]:
-            match = _INSTR.match(line)
-            if not match:
-                continue
-            todo.extend(re.findall(r"(?:body|condition|to_apply)=%?([\w.\-]+)", line)
-                        if match.group(1) in ("while", "call") else [])
-            called = re.search(r"calls=%?([\w.\-]+)", line)
-            if match.group(1) != "fusion" or not called:
-                continue
-            modules = collections.Counter(
-                m for m in map(module_of, comps.get(called.group(1), [])) if m)
-            out.append({"fusion": line.split("=")[0].strip().removeprefix("ROOT ")
-                        .lstrip("%"), "modules": dict(modules.most_common())})
+        modules = collections.Counter(
+            m for m in map(module_of, comps.get(called.group(1), [])) if m)
+        out.append({"fusion": line.split("=")[0].strip().removeprefix("ROOT ").lstrip("%"),
+                    "modules": dict(modules.most_common())})
     return out
 
 
