@@ -1,15 +1,33 @@
-"""The unrolled products of diffcapture.smallmath against numpy's, to the rounding bound
-of a length-k sum (k eps sum |a_j x_j|), with broadcasting as the step uses it."""
+"""diffcapture.smallmath in both forms (unrolled, as on a GPU, and the library forms of
+a CPU) against numpy's, to the rounding bound of a length-k sum (k eps sum |a_j x_j|),
+with broadcasting as the step uses it; and a rollout through the impact that is the
+same, to rounding, whichever form the step is traced with."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import assert_close
+from diffcapture import smallmath
+from diffcapture.conditions import TargetInitialState
+from diffcapture.control import make_gains
+from diffcapture.mjcf import build_model
+from diffcapture.rollout import Rollout
 from diffcapture.smallmath import dot, every, matvec, smallest, total
 
 EPS = np.finfo(np.float64).eps
+# The rollout of the two forms: the summation order differs, and 60 steps of stiff
+# contact amplify a last-bit difference by ~1e4 (test_planar's rollout bound, same cause).
+ROLLOUT_RTOL, ROLLOUT_FLOOR = 1e-10, 1e-12
+
+
+@pytest.fixture(params=[True, False], ids=["unrolled", "library"])
+def form(request, monkeypatch):
+    monkeypatch.setattr(smallmath, "UNROLL", request.param)
+    return request.param
 
 
 def _within_sum_bound(got, want, terms_abs, k):
@@ -20,7 +38,7 @@ def _within_sum_bound(got, want, terms_abs, k):
 @pytest.mark.parametrize("a_shape,x_shape", [((2, 2), (2,)), ((2, 2), (4, 2)),
                                              ((3, 14), (14,)), ((2, 3, 14), (14,)),
                                              ((14, 14), (3, 14)), ((2, 14, 3), (2, 3))])
-def test_matvec_is_the_matrix_product(a_shape, x_shape):
+def test_matvec_is_the_matrix_product(form, a_shape, x_shape):
     rng = np.random.default_rng(0)
     A, x = rng.normal(size=a_shape), rng.normal(size=x_shape)
     want = np.einsum("...nk,...k->...n", A, x)
@@ -30,7 +48,7 @@ def test_matvec_is_the_matrix_product(a_shape, x_shape):
     _within_sum_bound(got, want, terms, a_shape[-1])
 
 
-def test_dot_total_smallest_every():
+def test_dot_total_smallest_every(form):
     rng = np.random.default_rng(1)
     a, b = rng.normal(size=(2, 3, 1, 14)), rng.normal(size=(2, 1, 3, 14))
     got = dot(jnp.asarray(a), jnp.asarray(b))
@@ -46,8 +64,35 @@ def test_dot_total_smallest_every():
     assert not bool(every(jnp.asarray(flags)))
 
 
-def test_mismatched_lengths_are_refused():
+def test_mismatched_lengths_are_refused(form):
     with pytest.raises(ValueError, match="3 columns, x has 2"):
         matvec(jnp.ones((2, 3)), jnp.ones(2))
     with pytest.raises(ValueError, match="lengths 3 and 2"):
         dot(jnp.ones(3), jnp.ones(2))
+
+
+def test_the_choice_follows_the_backend_unless_overridden(monkeypatch):
+    monkeypatch.setattr(smallmath, "UNROLL", None)
+    monkeypatch.setattr(smallmath.jax, "default_backend", lambda: "cpu")
+    assert not smallmath.unrolled()
+    monkeypatch.setattr(smallmath.jax, "default_backend", lambda: "gpu")
+    assert smallmath.unrolled()
+    monkeypatch.setattr(smallmath, "UNROLL", False)
+    assert not smallmath.unrolled()
+
+
+def test_rollout_through_the_impact_is_the_same_in_both_forms(scenario, monkeypatch):
+    bundle = build_model(scenario)
+    g = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], make_gains(scenario))
+    ic = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None],
+                                TargetInitialState.from_scenario(scenario))
+    runs = {}
+    for unroll in (True, False):
+        monkeypatch.setattr(smallmath, "UNROLL", unroll)
+        runs[unroll] = Rollout(bundle, duration=0.12, chunk_steps=30)(g, ic)
+    ref, got = runs[False], runs[True]
+    assert np.asarray(ref.accumulators["peak"]).max() > 1.0  # the plates did push (N)
+    for name, value in ref.accumulators.items():
+        assert_close(got.accumulators[name], value, name, ROLLOUT_RTOL, ROLLOUT_FLOOR)
+    assert_close(got.final_qpos, ref.final_qpos, "qpos", ROLLOUT_RTOL, ROLLOUT_FLOOR)
+    assert_close(got.final_qvel, ref.final_qvel, "qvel", ROLLOUT_RTOL, ROLLOUT_FLOOR)

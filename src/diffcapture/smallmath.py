@@ -1,4 +1,4 @@
-"""Products and reductions of small arrays written as element-wise operations.
+"""Products and reductions of small arrays, unrolled into element-wise operations on a GPU.
 
 The step multiplies 2 x 2 rotations, 3 x 14 Jacobians and 14 x 3 Jacobian transposes by
 vectors, and sums or takes minima over a few contact points. Written with `@`, `sum` or
@@ -8,7 +8,13 @@ batch 1 pays a launch for each. Unrolled over the contracted axis (its length is
 and at most the model's 14 dofs) the same operations are element-wise, and XLA fuses
 them with their neighbours (docs/benchmarks.md).
 
-Sums run in index order, so a result differs from a dot's only by the order of
+On a CPU a dot launches nothing, and the unrolled forms made reverse-mode gradient
+programs compile about 1.7 times as long (docs/benchmarks.md), so there the functions
+keep the library forms. `UNROLL` overrides the choice (True or False; None: unroll
+unless the default backend is the CPU). It is read when a function is traced, so set it
+before building the jitted function.
+
+Unrolled sums run in index order, so a result differs from a dot's only by the order of
 rounding: within k * eps * sum |a_j x_j| for a contraction of length k. At a tie,
 `smallest`'s derivative may weight the tied entries differently from `jnp.min`'s (which
 splits it evenly); the minimum has no derivative there, and both give a convex
@@ -20,15 +26,24 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+UNROLL: bool | None = None
+
+
+def unrolled() -> bool:
+    """Whether the functions below unroll (see the module docstring)."""
+    return UNROLL if UNROLL is not None else jax.default_backend() != "cpu"
+
 
 def matvec(A: jax.Array, x: jax.Array) -> jax.Array:
     """A @ x for A (..., n, k) and x (..., k), broadcast over the leading axes: (..., n).
 
-    Unrolled over k (static) as k products and k - 1 additions.
+    Unrolled: over k (static) as k products and k - 1 additions.
     """
     k = A.shape[-1]
     if x.shape[-1] != k:
         raise ValueError(f"matvec: A has {k} columns, x has {x.shape[-1]} entries")
+    if not unrolled():
+        return jnp.matmul(A, x[..., None])[..., 0]
     out = A[..., 0] * x[..., None, 0]
     for j in range(1, k):
         out = out + A[..., j] * x[..., None, j]
@@ -36,10 +51,12 @@ def matvec(A: jax.Array, x: jax.Array) -> jax.Array:
 
 
 def dot(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Sum over the last axis of a * b, (...,), unrolled as in `matvec`."""
+    """Sum over the last axis of a * b, (...,); unrolled as in `matvec`."""
     k = a.shape[-1]
     if b.shape[-1] != k:
         raise ValueError(f"dot: lengths {k} and {b.shape[-1]} differ")
+    if not unrolled():
+        return jnp.sum(a * b, axis=-1)
     out = a[..., 0] * b[..., 0]
     for j in range(1, k):
         out = out + a[..., j] * b[..., j]
@@ -47,7 +64,9 @@ def dot(a: jax.Array, b: jax.Array) -> jax.Array:
 
 
 def total(x: jax.Array) -> jax.Array:
-    """Sum over the leading axis of x (k, ...), unrolled: (...)."""
+    """Sum over the leading axis of x (k, ...): (...)."""
+    if not unrolled():
+        return jnp.sum(x, axis=0)
     out = x[0]
     for j in range(1, x.shape[0]):
         out = out + x[j]
@@ -55,7 +74,9 @@ def total(x: jax.Array) -> jax.Array:
 
 
 def smallest(x: jax.Array) -> jax.Array:
-    """The least entry of x, a scalar, as a chain of element-wise minima."""
+    """The least entry of x, a scalar; unrolled as a chain of element-wise minima."""
+    if not unrolled():
+        return jnp.min(x)
     flat = x.reshape(-1)
     out = flat[0]
     for j in range(1, flat.shape[0]):
@@ -64,7 +85,9 @@ def smallest(x: jax.Array) -> jax.Array:
 
 
 def every(x: jax.Array) -> jax.Array:
-    """Whether every entry of the boolean x is true, as a chain of element-wise ands."""
+    """Whether every entry of the boolean x is true; unrolled as a chain of ands."""
+    if not unrolled():
+        return jnp.all(x)
     flat = x.reshape(-1)
     out = flat[0]
     for j in range(1, flat.shape[0]):
