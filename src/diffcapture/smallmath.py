@@ -73,23 +73,20 @@ def total(x: jax.Array) -> jax.Array:
     return out
 
 
-def smallest(x: jax.Array) -> jax.Array:
-    """The least entry of x, a scalar; unrolled as a chain of element-wise minima."""
-    if not unrolled():
-        return jnp.min(x)
+def _chain(x: jax.Array, combine) -> jax.Array:
+    """combine(...combine(combine(x0, x1), x2)..., x_last) over every entry of x."""
     flat = x.reshape(-1)
     out = flat[0]
     for j in range(1, flat.shape[0]):
-        out = jnp.minimum(out, flat[j])
+        out = combine(out, flat[j])
     return out
+
+
+def smallest(x: jax.Array) -> jax.Array:
+    """The least entry of x, a scalar; unrolled as a chain of element-wise minima."""
+    return _chain(x, jnp.minimum) if unrolled() else jnp.min(x)
 
 
 def every(x: jax.Array) -> jax.Array:
     """Whether every entry of the boolean x is true; unrolled as a chain of ands."""
-    if not unrolled():
-        return jnp.all(x)
-    flat = x.reshape(-1)
-    out = flat[0]
-    for j in range(1, flat.shape[0]):
-        out = out & flat[j]
-    return out
+    return _chain(x, jnp.logical_and) if unrolled() else jnp.all(x)
