@@ -2,14 +2,12 @@
 
 The model is planar (`mjcf`): every hinge turns about z, every slide moves in the x-y
 plane and every body frame is turned about z only. MJX's generic stages walk the body
-tree level by level with gathers and scatters (`scan.body_tree`), so on a GPU one step
-is a chain of about a hundred small kernels (docs/benchmarks.md). Here the same
-quantities are written as scalar arithmetic unrolled over this model's bodies and dofs
-at trace time: no gathers, no scatters, no small matrix products and no library calls,
-which leaves XLA free to fuse the position and velocity stages, the mass-matrix
-factorisation and Euler's step: on a GPU the step falls from about 120 kernels to 45
-(docs/benchmarks.md). The CPU compiler keeps most of it as separate small fusions, so
-the step is no faster there, and reverse-mode gradients through it are much slower.
+tree level by level with gathers and scatters (`scan.body_tree`): on a GPU a step is a
+chain of about 120 small kernels. Here the same quantities are scalar arithmetic
+unrolled over the bodies and dofs at trace time, with no gathers, scatters, small
+matrix products or library calls, so XLA fuses the stages, the mass-matrix LDL' and
+Euler's step: on a GPU into about 45 kernels (docs/benchmarks.md). A CPU's compiler
+keeps them as small separate fusions: no faster a step, and reverse mode much slower.
 
 What it computes, with MJX's definitions and conventions (`mujoco.mjx._src.smooth`,
 `passive`, `forward.euler`), so that the controller and the contact law read the same
@@ -192,12 +190,14 @@ def _sum_into_parents(tree: PlanarTree, per_body: list) -> list:
 
 
 def _mass_matrix(tree: PlanarTree, m: mjx.Model, kin: _Kinematics, inertia, dt):
-    """M as a dict (i, j) -> scalar over `_mass_pairs` (crb)."""
+    """M as a dict (i, j) -> scalar over `_mass_pairs` (crb): each dof's force
+    I_crb cdof_i once, then its products with the cdof_j of its chain."""
     crb = _sum_into_parents(tree, inertia)
     armature = m.dof_armature.astype(dt)
+    forces = [_inert_mul(crb[tree.dof_body[i]], kin.cdof[i]) for i in range(tree.nv)]
     M = {}
     for i, j in _mass_pairs(tree):
-        f, v = _inert_mul(crb[tree.dof_body[i]], kin.cdof[i]), kin.cdof[j]
+        f, v = forces[i], kin.cdof[j]
         M[i, j] = f[0] * v[0] + f[1] * v[1] + f[2] * v[2]
         if i == j:
             M[i, i] = M[i, i] + armature[i]
