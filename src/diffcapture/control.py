@@ -296,7 +296,7 @@ def paper_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.A
     lay = bundle.layout
     damping = bundle.scenario.controller.pinv_damping
     bias = u.bias - u.passive
-    # H Q''_B and every arm's H Q''_k in one product (H is symmetric: rows of Q H).
+    # H Q''_B and every arm's H Q''_k in one product.
     qaccs = jnp.concatenate([base_pd_qacc(gains.base_pd, u, lay)[None],
                              impedance_qaccs(gains.impedance, u, damping)])
     forces = matvec(u.H, qaccs) + bias
