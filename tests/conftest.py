@@ -109,6 +109,14 @@ def assert_close(a, b, what: str, rtol: float, floor: float) -> None:
                                      f"{b.flat[worst]!r}")
 
 
+def assert_rollouts_close(got, ref, rtol: float, floor: float) -> None:
+    """Every accumulator and the final state of two RolloutResults, by `assert_close`."""
+    for name, value in ref.accumulators.items():
+        assert_close(got.accumulators[name], value, name, rtol, floor)
+    assert_close(got.final_qpos, ref.final_qpos, "qpos", rtol, floor)
+    assert_close(got.final_qvel, ref.final_qvel, "qvel", rtol, floor)
+
+
 @pytest.fixture(scope="session")
 def scenario() -> Scenario:
     """The paper's scenario with every default."""

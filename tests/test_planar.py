@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from conftest import assert_close
+from conftest import assert_rollouts_close
 from diffcapture import planar
 from diffcapture import step as loop
 from diffcapture.conditions import TargetInitialState
@@ -187,19 +187,12 @@ def rollouts(scenario):
     return out
 
 
-def _close(a, b, what):
-    assert_close(a, b, what, ROLLOUT_RTOL, NOISE_FLOOR)
-
-
 def test_fused_rollout_equals_the_mjx_rollout(rollouts):
     """Accumulators (every Section 4.1 and Eq. 15 quantity) and final states, with
     contact, delays, holds and varied physics in the batch."""
     ref, got = rollouts["mjx"], rollouts["fused"]
     assert np.asarray(ref.accumulators["peak"]).max() > 1.0  # the plates did push (N)
-    for name, value in ref.accumulators.items():
-        _close(got.accumulators[name], value, name)
-    _close(got.final_qpos, ref.final_qpos, "qpos")
-    _close(got.final_qvel, ref.final_qvel, "qvel")
+    assert_rollouts_close(got, ref, ROLLOUT_RTOL, NOISE_FLOOR)
 
 
 def test_gradient_through_the_fused_dynamics_matches_finite_differences(scenario):

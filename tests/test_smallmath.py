@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import assert_close
+from conftest import assert_rollouts_close
 from diffcapture import smallmath
 from diffcapture.conditions import TargetInitialState
 from diffcapture.control import make_gains
@@ -92,7 +92,4 @@ def test_rollout_through_the_impact_is_the_same_in_both_forms(scenario, monkeypa
         runs[unroll] = Rollout(bundle, duration=0.12, chunk_steps=30)(g, ic)
     ref, got = runs[False], runs[True]
     assert np.asarray(ref.accumulators["peak"]).max() > 1.0  # the plates did push (N)
-    for name, value in ref.accumulators.items():
-        assert_close(got.accumulators[name], value, name, ROLLOUT_RTOL, ROLLOUT_FLOOR)
-    assert_close(got.final_qpos, ref.final_qpos, "qpos", ROLLOUT_RTOL, ROLLOUT_FLOOR)
-    assert_close(got.final_qvel, ref.final_qvel, "qvel", ROLLOUT_RTOL, ROLLOUT_FLOOR)
+    assert_rollouts_close(got, ref, ROLLOUT_RTOL, ROLLOUT_FLOOR)
