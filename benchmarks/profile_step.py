@@ -59,6 +59,9 @@ def parse_args(argv=None):
     p.add_argument("--set", action="append", default=[], dest="overrides",
                    metavar="SECTION.KEY=VALUE",
                    help="scenario override, e.g. simulation.dynamics=fused (repeatable)")
+    p.add_argument("--hlo-out", default="", help="folder for the optimised HLO of the "
+                   "step and of each rollout chunk; also counts each chunk's kernels "
+                   "(one more compilation per unroll)")
     p.add_argument("--tag", default="", help="suffix of the result file name")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
                    help="directory (file named after device and date) or a .json file")
@@ -160,11 +163,27 @@ def fusion_sources(text: str) -> list[dict]:
         called = re.search(r"calls=%?([\w.\-]+)", line)
         if op != "fusion" or not called:
             continue
-        modules = collections.Counter(
-            m for m in map(module_of, comps.get(called.group(1), [])) if m)
+        body = comps.get(called.group(1), [])
+        modules = collections.Counter(m for m in map(module_of, body) if m)
+        kind = re.search(r"kind=(\w+)", line)
+        root = next((_INSTR.match(x) for x in body if x.lstrip().startswith("ROOT")), None)
         out.append({"fusion": line.split("=")[0].strip().removeprefix("ROOT ").lstrip("%"),
+                    "kind": kind.group(1) if kind else None,
+                    "root": root.group(1) if root else None,
                     "modules": dict(modules.most_common())})
     return out
+
+
+def source_summary(text: str) -> dict:
+    """`fusion_sources` of a compiled module, and the number of its fusions per set of
+    source modules and per (fusion kind, root opcode): a reduction or a scatter roots
+    a kernel of its own on a GPU, so the roots say why the kernels did not merge."""
+    sources = fusion_sources(text)
+    by = collections.Counter("+".join(sorted(x["modules"])) or "(no source)"
+                             for x in sources)
+    roots = collections.Counter(f"{x['kind']}:{x['root']}" for x in sources)
+    return {"fusion_sources": sources, "fusions_by_modules": dict(by.most_common()),
+            "fusions_by_root": dict(roots.most_common())}
 
 
 def compiled_counts(jax, f, args, sources: bool = False) -> dict:
@@ -175,10 +194,7 @@ def compiled_counts(jax, f, args, sources: bool = False) -> dict:
     text = compiled.as_text()
     out = hlo_counts(text)
     if sources:
-        out["fusion_sources"] = fusion_sources(text)
-        by = collections.Counter("+".join(sorted(x["modules"])) or "(no source)"
-                                 for x in out["fusion_sources"])
-        out["fusions_by_modules"] = dict(by.most_common())
+        out.update(source_summary(text))
     out["compile_s"] = time.perf_counter() - t0
     return out
 
@@ -247,6 +263,12 @@ def count_trace_events(trace_dir: Path, steps: int) -> dict:
             "gpu_events_per_step": sum(r["per_step"] for r in gpu) if gpu else None}
 
 
+def _write_hlo(folder: str, name: str, text: str) -> None:
+    path = Path(folder)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / f"{name}.hlo.txt").write_text(text)
+
+
 def main(argv=None):
     args = parse_args(argv)
     import jax
@@ -298,6 +320,9 @@ def main(argv=None):
     f, fargs = next((f, a) for n, f, a in step_stages(bundle, dtype) if n == "step")
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], fargs)
     counts = compiled_counts(jax, jax.vmap(f), one)
+    if args.hlo_out:
+        _write_hlo(args.hlo_out, "step-vmap-batch1",
+                   jax.jit(jax.vmap(f)).lower(*one).compile().as_text())
     t, runs = median_time(jax, scan_timer(jax, jnp, jax.vmap(f), one, args.steps), one,
                           args.repeats)
     stages.append({"stage": "step.vmap_batch1", "harness": "null", **counts,
@@ -328,9 +353,16 @@ def main(argv=None):
         row = {"unroll": unroll, "batch": 1, "steps": args.steps, "first_call_s": first,
                "us_per_step": statistics.median(runs) / args.steps * 1e6,
                "runs_us_per_step": [r / args.steps * 1e6 for r in runs]}
-        rollouts.append(row)
         print(f"  rollout unroll {unroll}: {row['us_per_step']:.1f} us a step "
               f"(first call {first:.1f} s)", flush=True)
+        if args.hlo_out:
+            text = roll.lower_chunk(gains, ics).compile().as_text()
+            _write_hlo(args.hlo_out, f"chunk-unroll{unroll}", text)
+            row["chunk"] = {**hlo_counts(text), **source_summary(text)}
+            print(f"    chunk: fusions {row['chunk']['fusions']}, kernels "
+                  f"{row['chunk']['kernels']}; by root {row['chunk']['fusions_by_root']}",
+                  flush=True)
+        rollouts.append(row)
 
     out_path = Path(args.out)
     kind = host["device_kind"].replace(" ", "-").replace("/", "-")

@@ -30,3 +30,17 @@ def test_every_fusion_is_counted_and_traced_to_this_file():
     # The dot launches too: as a fusion of its own, a dot or a library call.
     assert counts["kernels"] == sum(counts["kernel_ops"].values()) >= 2
     assert counts["kernel_ops"].get("fusion", 0) == counts["fusions"]
+
+
+def _a_reduction(x):
+    return jnp.sum(jnp.exp(x) * 3.0, axis=1)
+
+
+def test_each_fusion_names_its_kind_and_root():
+    counts = profile_step.compiled_counts(jax, _a_reduction, (jnp.ones((8, 8)),),
+                                          sources=True)
+    assert sum(counts["fusions_by_root"].values()) == counts["fusions"] >= 1
+    for fusion in counts["fusion_sources"]:
+        assert fusion["kind"] and fusion["kind"].startswith("k"), fusion
+    # The reduction is fused with the exponential, and roots its kernel.
+    assert any(f["root"] == "reduce" for f in counts["fusion_sources"]), counts

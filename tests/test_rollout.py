@@ -176,6 +176,17 @@ def test_second_call_does_not_recompile(runs):
     assert runs["plain"]._chunk._cache_size() == 1
 
 
+def test_lowered_chunk_is_the_chunk_that_runs(runs):
+    """`lower_chunk` lowers the program the batch runs: the time loop, for the batch's
+    shapes, without compiling or adding to the chunk's cache."""
+    plain = runs["plain"]
+    text = plain.lower_chunk(stack_gains(runs["sets"]), runs["ics"]).as_text()
+    assert "stablehlo.while" in text
+    n = len(runs["sets"])
+    assert f"tensor<{n}x{plain.bundle.nv}xf" in text  # the batch's qvel
+    assert plain._chunk._cache_size() == 1
+
+
 def test_diverging_element_is_flagged_and_isolated(runs):
     first, second = runs["first"], runs["second"]
     assert not first.diverged.any()

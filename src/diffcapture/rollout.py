@@ -206,17 +206,28 @@ class Rollout:
             return CompileChoices(self.bundle.scenario.controller.delay_steps, False)
         return check_physics(physics, self.bundle)
 
-    def seconds_per_step(self, gains: Gains, ics: TargetInitialState,
-                         physics: Physics | None = None) -> float:
-        """Wall time of one step of this batch, from a second run of one chunk (the
-        first compiles, and the compiled chunk is then reused by the real run)."""
+    def _first_chunk_args(self, gains: Gains, ics: TargetInitialState,
+                          physics: Physics | None) -> tuple:
+        """The arguments of the batch's first chunk (noise switch last, static)."""
         cast = lambda x: np.asarray(x, self.dtype)  # noqa: E731
         gains, ics = jax.tree_util.tree_map(cast, gains), jax.tree_util.tree_map(cast, ics)
         choices = self._choices(physics)
         physics = _cast_physics(physics, self.dtype)
         state, acc = self._start(ics, choices.delay_buffer)
-        args = (gains, state, acc, self._template, self._thresholds,
+        return (gains, state, acc, self._template, self._thresholds,
                 jnp.asarray(self.total_steps, jnp.int32), physics, choices.noise_on)
+
+    def lower_chunk(self, gains: Gains, ics: TargetInitialState,
+                    physics: Physics | None = None) -> jax.stages.Lowered:
+        """The chunk this batch runs, lowered (`.compile().as_text()` is the optimised
+        program the backend executes: what profiling tools count kernels in)."""
+        return self._chunk.lower(*self._first_chunk_args(gains, ics, physics))
+
+    def seconds_per_step(self, gains: Gains, ics: TargetInitialState,
+                         physics: Physics | None = None) -> float:
+        """Wall time of one step of this batch, from a second run of one chunk (the
+        first compiles, and the compiled chunk is then reused by the real run)."""
+        args = self._first_chunk_args(gains, ics, physics)
         jax.block_until_ready(self._chunk(*args))
         t0 = time.perf_counter()
         jax.block_until_ready(self._chunk(*args))
