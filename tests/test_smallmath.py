@@ -16,7 +16,7 @@ from diffcapture.conditions import TargetInitialState
 from diffcapture.control import make_gains
 from diffcapture.mjcf import build_model
 from diffcapture.rollout import Rollout
-from diffcapture.smallmath import dot, every, matvec, smallest, total
+from diffcapture.smallmath import dot, every, matvec, place, smallest, total
 
 EPS = np.finfo(np.float64).eps
 # The rollout of the two forms: the summation order differs, and 60 steps of stiff
@@ -69,6 +69,29 @@ def test_mismatched_lengths_are_refused(form):
         matvec(jnp.ones((2, 3)), jnp.ones(2))
     with pytest.raises(ValueError, match="lengths 3 and 2"):
         dot(jnp.ones(3), jnp.ones(2))
+
+
+def test_place_is_the_scatter_it_replaces_bit_for_bit():
+    rng = np.random.default_rng(3)
+    rows = jnp.asarray(rng.normal(size=(3, 6)))
+    got = place(rows, [7, 0, 4], 9)
+    want = jnp.zeros((9, 6), rows.dtype).at[jnp.array([7, 0, 4])].set(rows)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    vec = jnp.asarray(rng.normal(size=3))
+    np.testing.assert_array_equal(np.asarray(place(vec, np.array([0, 1, 2]), 5)),
+                                  np.concatenate([np.asarray(vec), [0.0, 0.0]]))
+    # No scatter left for a GPU to launch on its own.
+    assert "scatter" not in jax.jit(lambda r: place(r, [7, 0, 4], 9)).lower(rows).as_text()
+
+
+def test_place_refuses_ambiguous_or_outside_positions():
+    rows = jnp.ones((2, 3))
+    with pytest.raises(ValueError, match="distinct"):
+        place(rows, [1, 1], 4)
+    with pytest.raises(ValueError, match=r"in \[0, 4\)"):
+        place(rows, [1, 4], 4)
+    with pytest.raises(ValueError, match="2 rows of values for 3 positions"):
+        place(rows, [0, 1, 2], 4)
 
 
 def test_the_choice_follows_the_backend_unless_overridden(monkeypatch):

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from diffcapture.jacobians import point_jacobian
 from diffcapture.mjcf import ModelBundle
 from diffcapture.mjx_compat import constraint_rows, mjx
-from diffcapture.smallmath import dot, matvec, smallest, total
+from diffcapture.smallmath import dot, matvec, place, smallest, total
 
 
 def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
@@ -150,20 +150,27 @@ def penalty_contact(bundle: ModelBundle, d: mjx.Data, params=None):
         lambda p, v, w, c, bc, br, bh, bv, bw, bcom: _point_contacts(
             params, p[None], (v, w, c), (bc, br, bh), (bv, bw, bcom)))(*batch)
     f_pts, signed = f_pts[:, 0].reshape(n, 2, 4, 2), signed[:, 0].reshape(n, 2, 4)
-    xfrc = jnp.zeros((m.nbody, 6), d.qpos.dtype)
-    forces, gaps = [], []
+    # Each body's planar wrench (f_x, f_y, tau_z) about its centre of mass, equal and
+    # opposite at each point, summed here and placed once (no scatter into xfrc).
+    wrenches, forces, gaps = {}, [], []
+    target_body = int(lay.target_body)
     for k in range(n):
         body, p_center = plates[k], poses[k][0]
-        # Wrenches about each body's centre of mass, equal and opposite at each point.
         pts = batch[0].reshape(n, 8, 2)[k]
         f_plate = jnp.concatenate([f_pts[k, 0], -f_pts[k, 1]])
         f_total = total(f_plate)
         tau_plate = total(cross2(pts - p_center, f_plate))
         tau_target = total(cross2(pts - t_center, -f_plate))
-        xfrc = xfrc.at[body, :2].add(f_total).at[body, 5].add(tau_plate)
-        xfrc = xfrc.at[lay.target_body, :2].add(-f_total).at[lay.target_body, 5].add(tau_target)
+        for b, w in ((body, jnp.concatenate([f_total, tau_plate[None]])),
+                     (target_body, jnp.concatenate([-f_total, tau_target[None]]))):
+            wrenches[b] = wrenches[b] + w if b in wrenches else w
         forces.append(f_total)
         gaps.append(smallest(signed[k]))
+    bodies = sorted(wrenches)
+    planar_wrench = jnp.stack([wrenches[b] for b in bodies])
+    zeros = jnp.zeros((len(bodies), 3), d.qpos.dtype)
+    rows = jnp.concatenate([planar_wrench[:, :2], zeros, planar_wrench[:, 2:]], axis=1)
+    xfrc = place(rows.astype(d.qpos.dtype), bodies, m.nbody)
     return xfrc, jnp.stack(forces), jnp.stack(gaps)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from diffcapture.jacobians import point_jacobian, point_jacobian_dot
 from diffcapture.measurement import noise_draw
@@ -26,7 +27,7 @@ from diffcapture.mjx_compat import mjx
 from diffcapture.physics import Plant, scenario_plant
 from diffcapture.pytree import pytree_dataclass
 from diffcapture.scenario import Scenario
-from diffcapture.smallmath import dot, matvec, total
+from diffcapture.smallmath import dot, matvec, place, total
 
 
 @pytree_dataclass
@@ -265,7 +266,7 @@ def base_pd_qacc(gains: BasePDGains, u: ControlInputs, layout) -> jax.Array:
     Kp = _diag3(gains.kp_T, gains.kp_R)
     Kd = _diag3(gains.kd_T, gains.kd_R)
     qacc_base = -(Kp * u.e_B + Kd * u.edot_B)
-    return jnp.zeros(u.H.shape[0], u.H.dtype).at[layout.base_dofs].set(qacc_base)
+    return place(qacc_base.astype(u.H.dtype), layout.base_dofs, u.H.shape[0])
 
 
 def base_body_frame(base_angle: jax.Array, generalized: jax.Array) -> jax.Array:
@@ -322,7 +323,7 @@ def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle,
     bias = u.bias - u.passive
     g_base = base_generalized_force(gains.base_pd, u, lay)
     nv = u.H.shape[0]
-    base_force = jnp.zeros(nv, u.H.dtype).at[lay.base_dofs].set(g_base)
+    base_force = place(g_base.astype(u.H.dtype), lay.base_dofs, nv)
     arm_dofs = lay.arm_dofs.reshape(-1)
     J_all = u.J_ll.reshape(n_arms * 3, nv)
     # H^-1 applied to the arm selection matrix and to the known forces, in one solve.
@@ -353,5 +354,6 @@ def controls(gains: Gains, u: ControlInputs, bundle: ModelBundle,
     else:
         ctrl = paper_controls(gains, u, bundle)
     if not ctl.base_thrusters:
-        ctrl = ctrl.at[jnp.asarray(bundle.layout.base_actuators)].set(0.0)
+        off = np.isin(np.arange(ctrl.shape[0]), bundle.layout.base_actuators)
+        ctrl = jnp.where(off, jnp.zeros_like(ctrl), ctrl)
     return ctrl

@@ -1,4 +1,5 @@
-"""Products and reductions of small arrays, unrolled into element-wise operations on a GPU.
+"""Products and reductions of small arrays, unrolled into element-wise operations on a GPU,
+and a placement of rows without a scatter.
 
 The step multiplies 2 x 2 rotations, 3 x 14 Jacobians and 14 x 3 Jacobian transposes by
 vectors, and sums or takes minima over a few contact points. Written with `@`, `sum` or
@@ -90,3 +91,24 @@ def smallest(x: jax.Array) -> jax.Array:
 def every(x: jax.Array) -> jax.Array:
     """Whether every entry of the boolean x is true; unrolled as a chain of ands."""
     return _chain(x, jnp.logical_and) if unrolled() else jnp.all(x)
+
+
+def place(values: jax.Array, positions, size: int) -> jax.Array:
+    """An array of `size` rows, zero but for values[i] (k, ...) at row positions[i].
+
+    `x.at[positions].set(values)` is a scatter, which on a GPU is a kernel of its own that
+    nothing fuses into; a stack of the rows is a concatenation, which fuses with its
+    producers and consumers. Positions are static and distinct (a repeated one would be
+    ambiguous: sum the values first). No arithmetic, so both ways give the same bits;
+    this one is used on every backend.
+    """
+    positions = [int(p) for p in positions]
+    if len(positions) != values.shape[0]:
+        raise ValueError(f"place: {values.shape[0]} rows of values for {len(positions)} "
+                         "positions")
+    if len(set(positions)) != len(positions) or not all(0 <= p < size for p in positions):
+        raise ValueError(f"place: positions {positions} must be distinct and in "
+                         f"[0, {size})")
+    row = dict(zip(positions, range(len(positions))))
+    zero = jnp.zeros(values.shape[1:], values.dtype)
+    return jnp.stack([values[row[i]] if i in row else zero for i in range(size)])
