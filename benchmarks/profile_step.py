@@ -251,13 +251,24 @@ def count_trace_events(trace_dir: Path, steps: int) -> dict:
             pname[e["pid"]] = e["args"]["name"]
         if e.get("ph") == "M" and e.get("name") == "thread_name":
             tname[(e["pid"], e["tid"])] = e["args"]["name"]
-    counts = collections.Counter()
+    counts, names = collections.Counter(), collections.defaultdict(collections.Counter)
+    busy = collections.Counter()
     for e in events:
         if e.get("ph") == "X":
-            counts[(pname.get(e["pid"], str(e["pid"])),
-                    tname.get((e["pid"], e.get("tid")), str(e.get("tid"))))] += 1
-    rows = [{"process": p, "thread": t, "events": n, "per_step": n / steps}
-            for (p, t), n in counts.most_common()]
+            key = (pname.get(e["pid"], str(e["pid"])),
+                   tname.get((e["pid"], e.get("tid")), str(e.get("tid"))))
+            counts[key] += 1
+            names[key][e.get("name", "")] += 1
+            busy[key] += float(e.get("dur", 0.0))
+    # The busiest threads' event names (kernels, copies, host-side thunks) per step:
+    # which launches a step is made of.
+    # busy_us_per_step: the summed durations (us) of the thread's events, a step; on a
+    # GPU stream, the time its kernels ran, against the step's wall time the gaps.
+    rows = [{"process": p, "thread": t, "events": n, "per_step": n / steps,
+             "busy_us_per_step": busy[(p, t)] / steps,
+             **({"names_per_step": {k: v / steps for k, v in
+                                    names[(p, t)].most_common(80)}} if i < 3 else {})}
+            for i, ((p, t), n) in enumerate(counts.most_common())]
     gpu = [r for r in rows if "gpu" in r["process"].lower()]
     return {"file": files[-1].name, "steps": steps, "threads": rows[:40],
             "gpu_events_per_step": sum(r["per_step"] for r in gpu) if gpu else None}
@@ -382,7 +393,9 @@ def main(argv=None):
             trace = count_trace_events(trace_dir, args.trace_steps)
         except Exception as exc:  # a profiler backend that is missing or fails
             trace = {"error": f"{type(exc).__name__}: {exc}"}
-        print(f"  trace: {trace.get('gpu_events_per_step')} GPU events a step "
+        busy = [r["busy_us_per_step"] for r in trace.get("threads", [])[:1]]
+        print(f"  trace: {trace.get('gpu_events_per_step')} GPU events a step, busiest "
+              f"thread {busy} us busy a step "
               f"{trace.get('error', '')}", flush=True)
 
     step_row = next(r for r in stages if r["stage"] == "step")

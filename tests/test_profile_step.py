@@ -44,3 +44,24 @@ def test_each_fusion_names_its_kind_and_root():
         assert fusion["kind"] and fusion["kind"].startswith("k"), fusion
     # The reduction is fused with the exponential, and roots its kernel.
     assert any(f["root"] == "reduce" for f in counts["fusion_sources"]), counts
+
+
+def test_trace_events_are_counted_per_thread_and_name(tmp_path):
+    import gzip
+    import json
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7,
+             "args": {"name": "Stream #14(Compute)"}},
+            {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}}]
+    kernels = [{"ph": "X", "pid": 1, "tid": 7, "name": name, "dur": 1.5}
+               for _ in range(4) for name in ("loop_add_fusion", "loop_add_fusion", "memcpy")]
+    host = [{"ph": "X", "pid": 2, "tid": 3, "name": "WhileThunk"}] * 4
+    with gzip.open(tmp_path / "x.trace.json.gz", "wt") as fh:
+        json.dump({"traceEvents": meta + kernels + host}, fh)
+    out = profile_step.count_trace_events(tmp_path, steps=4)
+    assert out["gpu_events_per_step"] == 3.0
+    gpu = out["threads"][0]
+    assert gpu["thread"] == "Stream #14(Compute)" and gpu["per_step"] == 3.0
+    assert gpu["names_per_step"] == {"loop_add_fusion": 2.0, "memcpy": 1.0}
+    assert gpu["busy_us_per_step"] == 4.5
+    assert out["threads"][1]["names_per_step"] == {"WhileThunk": 1.0}
