@@ -19,6 +19,7 @@ run() {  # run LIMIT_S COMMAND...: the command under a time limit, its output in
 }
 run 150 python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 --trace \
   $fused --hlo-out "$out/hlo" --tag dynamics-fused-latency --out "$out"
+gzip -rq "$out/hlo" 2>/dev/null
 run 120 python3 benchmarks/throughput.py --batches 1,65536 --steps 1000 --repeats 3 \
   --gradient-batches 1 --gradient-modes forward --gradient-steps 1000 --baseline-steps 3000 \
   $fused \
@@ -29,4 +30,4 @@ run 100 python3 benchmarks/tune_speed.py --duration 60 --float32 --repeats 1 \
   --gradient forward $fused --out "$out/tune_speed-60s-forward-dynamics-fused.json"
 run 120 python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 \
   --unroll 2 $fused --hlo-out "$out/hlo-unroll2" --tag dynamics-fused-unroll2 --out "$out"
-gzip -rq "$out"/hlo* 2>/dev/null
+gzip -rq "$out/hlo-unroll2" 2>/dev/null
