@@ -307,7 +307,31 @@ def main(argv=None):
                 timespec="seconds")}
     print(f"device {host['device_kind']} ({host['platform']}), {args.dtype}", flush=True)
     wanted = [x for x in args.stages.split(",") if x]
-    stages = []
+    out_path = Path(args.out)
+    kind = host["device_kind"].replace(" ", "-").replace("/", "-")
+    if out_path.suffix != ".json":
+        name = f"profile_step-{kind}-{host['date'][:10]}" + (f"-{args.tag}" if args.tag
+                                                           else "")
+        out_path = out_path / f"{name}.json"
+    stages, rollouts = [], []
+
+    def save(trace=None):
+        """Rewrites the result file with the rows so far (a run stopped part-way keeps
+        what it finished)."""
+        step_row = next((r for r in stages if r["stage"] == "step"), None)
+        result = {"host": host,
+                  "config": {"dtype": args.dtype, "scenario": "default (paper controller, "
+                             "penalty contact)", "batch": 1, "steps": args.steps,
+                             "repeats": args.repeats, "overrides": list(args.overrides),
+                             "dynamics": s.simulation.dynamics},
+                  "step": step_row and {k: step_row[k] for k in (
+                      "fusions", "kernels", "custom_calls", "while_loops", "us_per_step")},
+                  "stages": stages, "rollout": rollouts, "trace": trace}
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        partial = out_path.with_name(out_path.name + ".partial")
+        partial.write_text(json.dumps(result, indent=2) + "\n")
+        partial.replace(out_path)
+
     for name, f, fargs in step_stages(bundle, dtype):
         if wanted and name not in wanted and name not in ("null", "null.data", "step"):
             continue
@@ -320,6 +344,7 @@ def main(argv=None):
                "us_per_step": t / args.steps * 1e6,
                "runs_us_per_step": [r / args.steps * 1e6 for r in runs]}
         stages.append(row)
+        save()
         print(f"  {name:28s} fusions {row['fusions']:4d}  kernels {row['kernels']:4d}  "
               f"custom calls {row['custom_calls']:3d}  {row['us_per_step']:9.1f} us",
               flush=True)
@@ -345,11 +370,11 @@ def main(argv=None):
     null = {r["stage"]: r["us_per_step"] for r in stages if r["stage"].startswith("null")}
     for r in stages:
         r["us_per_step_less_harness"] = r["us_per_step"] - null.get(r["harness"], 0.0)
+    save()
 
     # The step as the rollout runs it (scan of the chunk, accumulators), batch 1.
     gains = jax.tree_util.tree_map(lambda x: x[None], make_gains(s, dtype=dtype))
     ics = TargetInitialState.from_speed_rate([3.0], [0.5], dtype=dtype)
-    rollouts = []
     for unroll in [int(u) for u in args.unroll.split(",") if u]:
         roll = Rollout(bundle, dtype=dtype, chunk_steps=args.steps,
                        duration=args.steps * s.simulation.dt, unroll=unroll)
@@ -374,13 +399,8 @@ def main(argv=None):
                   f"{row['chunk']['kernels']}; by root {row['chunk']['fusions_by_root']}",
                   flush=True)
         rollouts.append(row)
+        save()
 
-    out_path = Path(args.out)
-    kind = host["device_kind"].replace(" ", "-").replace("/", "-")
-    if out_path.suffix != ".json":
-        name = f"profile_step-{kind}-{host['date'][:10]}" + (f"-{args.tag}" if args.tag
-                                                           else "")
-        out_path = out_path / f"{name}.json"
     trace = None
     if args.trace:
         trace_dir = out_path.parent / f"{out_path.stem}-trace"
@@ -398,17 +418,7 @@ def main(argv=None):
               f"thread {busy} us busy a step "
               f"{trace.get('error', '')}", flush=True)
 
-    step_row = next(r for r in stages if r["stage"] == "step")
-    result = {"host": host,
-              "config": {"dtype": args.dtype, "scenario": "default (paper controller, "
-                         "penalty contact)", "batch": 1, "steps": args.steps,
-                         "repeats": args.repeats, "overrides": list(args.overrides),
-                         "dynamics": s.simulation.dynamics},
-              "step": {k: step_row[k] for k in ("fusions", "kernels", "custom_calls",
-                                                "while_loops", "us_per_step")},
-              "stages": stages, "rollout": rollouts, "trace": trace}
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(result, indent=2) + "\n")
+    save(trace)
     print(f"wrote {out_path}")
 
 

@@ -42,6 +42,24 @@ def main() -> None:
                              run_environment, run_grid, scenario_gains, table2_grid)
 
     scenario = apply_overrides(Scenario(), args.overrides)
+    dev = jax.devices()[0]
+    path = Path(args.out)
+    tag = f"-{args.tag}" if args.tag else ""
+    name = path / (f"sweep_speed-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
+                   f"{tag}.json")
+
+    def save(res: dict) -> Path:
+        out = {"benchmark": "sweep speed: Table 2 grid and applicability map",
+               **run_environment(),
+               "dt_s": scenario.simulation.dt, "overrides": list(args.overrides),
+               "dynamics": scenario.simulation.dynamics,
+               "duration_s": args.duration or scenario.simulation.duration, **res}
+        path.mkdir(parents=True, exist_ok=True)
+        partial = name.with_name(name.name + ".partial")
+        partial.write_text(json.dumps(out, indent=1))
+        partial.replace(name)
+        return name
+
     grid = table2_grid(scenario)
     res = {}
     first, second, t_first, t_second = timed_twice(
@@ -54,6 +72,7 @@ def main() -> None:
                      "agreement": second.agreement(),
                      "identical_repeat": bool(np.array_equal(first.evaluation.J, second.evaluation.J))}
     print(json.dumps(res["table2"]), flush=True)
+    save(res)  # the grid's row survives a run stopped during the map
     layout = fine_layout(*args.map)
     best = scenario_gains(scenario)
     first, second, t_first, t_second = timed_twice(
@@ -67,19 +86,7 @@ def main() -> None:
                   "pass_fraction": float(second.evaluation.passed.mean()),
                   "diverged": int(second.evaluation.diverged.sum())}
     print(json.dumps(res["map"]), flush=True)
-    dev = jax.devices()[0]
-    out = {"benchmark": "sweep speed: Table 2 grid and applicability map",
-           **run_environment(),
-           "dt_s": scenario.simulation.dt, "overrides": list(args.overrides),
-           "dynamics": scenario.simulation.dynamics,
-           "duration_s": args.duration or scenario.simulation.duration, **res}
-    path = Path(args.out)
-    path.mkdir(parents=True, exist_ok=True)
-    tag = f"-{args.tag}" if args.tag else ""
-    name = path / (f"sweep_speed-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
-                   f"{tag}.json")
-    name.write_text(json.dumps(out, indent=1))
-    print(f"wrote {name}")
+    print(f"wrote {save(res)}")
 
 
 if __name__ == "__main__":

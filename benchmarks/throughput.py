@@ -165,6 +165,30 @@ def main(argv=None):
     print(f"device {host['device_kind']} ({host['platform']}), {args.dtype}, matmul "
           f"{config['matmul_precision']}, period {args.period_steps}", flush=True)
 
+    # The result file is rewritten after every row, so a run stopped part-way (a time
+    # limit, a lost machine) keeps the rows it finished.
+    forward, gradient, variants = [], [], []
+    run_record = {"config": config, "scenario_values": scenario_to_dict(s),
+                  "forward": forward, "gradient": gradient, "variants": variants}
+    out_path = Path(args.out)
+    if out_path.suffix != ".json":
+        kind = host["device_kind"].replace(" ", "-").replace("/", "-")
+        name = f"throughput-{kind}-{host['date'][:10]}" + (f"-{args.tag}" if args.tag else "")
+        out_path = out_path / f"{name}.json"
+    result = {"host": host, "runs": [], "baseline": None}
+    if args.append and out_path.exists():
+        result = json.loads(out_path.read_text())
+    result["runs"].append(run_record)
+    if baseline is not None:
+        result["baseline"] = baseline
+
+    def save():
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        partial = out_path.with_name(out_path.name + ".partial")
+        partial.write_text(json.dumps(result, indent=2) + "\n")
+        partial.replace(out_path)
+
+    save()
     rng = np.random.default_rng(0)
 
     def batch_inputs(batch):
@@ -175,7 +199,6 @@ def main(argv=None):
                                                  rng.uniform(0.0, 1.0, batch), dtype=dtype)
         return gains, ics
 
-    forward = []
     for batch in _ints(args.batches):
         rollout = Rollout(bundle, dtype=dtype, chunk_steps=args.steps,
                           duration=args.steps * dt)
@@ -195,11 +218,11 @@ def main(argv=None):
                "finite": bool(np.isfinite(r.final_qpos).all()),
                "peak_device_memory_bytes": peak_memory_bytes(jax)}
         forward.append(row)
+        save()
         print(f"  forward batch {batch:6d}: {row['env_steps_per_s']:12.0f} env-steps/s, "
               f"{row['step_latency_ms']:.3f} ms a step, first call {first:.1f} s, "
               f"diverged {row['diverged']}", flush=True)
 
-    gradient = []
     modes = [m for m in args.gradient_modes.split(",") if m]
     for mode in modes:
         if mode not in ("reverse", "forward"):
@@ -241,11 +264,11 @@ def main(argv=None):
                "step_latency_ms": run / g_steps * 1e3, "finite": grads_finite,
                "peak_device_memory_bytes": peak_memory_bytes(jax)}
         gradient.append(row)
+        save()
         print(f"  gradient {mode} batch {batch:5d}: {row['env_steps_per_s']:12.0f} "
               f"env-steps/s, {row['step_latency_ms']:.3f} ms a step, first call "
               f"{first:.1f} s, finite {grads_finite}", flush=True)
 
-    variants = []
     template = make_template(bundle, dtype)
     m = bundle.mjx_model
     for name in [v for v in args.variants.split(",") if v]:
@@ -275,25 +298,11 @@ def main(argv=None):
                    "runs_s": runs, "env_steps_per_s": batch * args.steps / run,
                    "step_latency_ms": run / args.steps * 1e3}
             variants.append(row)
+            save()
             print(f"  variant {name:8s} batch {batch:6d}: {row['env_steps_per_s']:12.0f} "
                   f"env-steps/s, {row['step_latency_ms']:.3f} ms a step", flush=True)
 
-    run_record = {"config": config, "scenario_values": scenario_to_dict(s),
-                  "forward": forward, "gradient": gradient,
-                  "variants": variants}
-    out_path = Path(args.out)
-    if out_path.suffix != ".json":
-        kind = host["device_kind"].replace(" ", "-").replace("/", "-")
-        name = f"throughput-{kind}-{host['date'][:10]}" + (f"-{args.tag}" if args.tag else "")
-        out_path = out_path / f"{name}.json"
-    result = {"host": host, "runs": [], "baseline": None}
-    if args.append and out_path.exists():
-        result = json.loads(out_path.read_text())
-    result["runs"].append(run_record)
-    if baseline is not None:
-        result["baseline"] = baseline
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    out_path.write_text(json.dumps(result, indent=2) + "\n")
+    save()
     print(f"wrote {out_path}")
 
 
