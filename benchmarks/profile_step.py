@@ -111,14 +111,32 @@ def _launched_instructions(comps: dict[str, list[str]], entry: str):
             todo.extend(refs)
 
 
+def _work(ops: collections.Counter) -> dict:
+    """The opcodes that launch work, most frequent first."""
+    return dict(sorted(((k, v) for k, v in ops.items() if k not in _FREE_OPS),
+                       key=lambda kv: -kv[1]))
+
+
 def hlo_counts(text: str) -> dict:
     """Fusions, custom calls and work-doing instructions of the computations that run
-    as a sequence of kernels (`_launched_instructions`)."""
-    ops = collections.Counter(op for op, _ in _launched_instructions(*_computations(text)))
-    work = {k: v for k, v in ops.items() if k not in _FREE_OPS}
+    as a sequence of kernels (`_launched_instructions`), and for each while loop those
+    of its body (what one iteration launches: a rollout chunk's kernels a step, the
+    copies of loop-carried values included)."""
+    comps, entry = _computations(text)
+    ops = collections.Counter()
+    loops = []
+    for op, line in _launched_instructions(comps, entry):
+        ops[op] += 1
+        body = re.search(r"body=%?([\w.\-]+)", line) if op == "while" else None
+        if body:
+            body_ops = _work(collections.Counter(
+                o for o, _ in _launched_instructions(comps, body.group(1))))
+            loops.append({"body": body.group(1), "kernels": sum(body_ops.values()),
+                          "kernel_ops": body_ops})
+    work = _work(ops)
     return {"fusions": ops.get("fusion", 0), "custom_calls": ops.get("custom-call", 0),
             "while_loops": ops.get("while", 0), "kernels": sum(work.values()),
-            "kernel_ops": dict(sorted(work.items(), key=lambda kv: -kv[1]))}
+            "kernel_ops": work, "loop_bodies": loops}
 
 
 def _numbered_table(lines: list[str], title: str) -> dict[int, str]:
@@ -395,9 +413,10 @@ def main(argv=None):
             text = roll.lower_chunk(gains, ics).compile().as_text()
             _write_hlo(args.hlo_out, f"chunk-unroll{unroll}", text)
             row["chunk"] = {**hlo_counts(text), **source_summary(text)}
+            bodies = [b["kernel_ops"] for b in row["chunk"]["loop_bodies"]]
             print(f"    chunk: fusions {row['chunk']['fusions']}, kernels "
-                  f"{row['chunk']['kernels']}; by root {row['chunk']['fusions_by_root']}",
-                  flush=True)
+                  f"{row['chunk']['kernels']}, a scan iteration {bodies}; by root "
+                  f"{row['chunk']['fusions_by_root']}", flush=True)
         rollouts.append(row)
         save()
 

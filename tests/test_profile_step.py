@@ -65,3 +65,17 @@ def test_trace_events_are_counted_per_thread_and_name(tmp_path):
     assert gpu["names_per_step"] == {"loop_add_fusion": 2.0, "memcpy": 1.0}
     assert gpu["busy_us_per_step"] == 4.5
     assert out["threads"][1]["names_per_step"] == {"WhileThunk": 1.0}
+
+
+def test_a_loop_body_is_counted_on_its_own():
+    def many_steps(x):
+        def body(carry, _):
+            return jnp.sin(carry) * 2.0 + jnp.sum(carry), None
+        return jax.lax.scan(body, x, None, length=1000)[0]  # too long to unroll
+
+    counts = profile_step.compiled_counts(jax, many_steps, (jnp.ones(8),))
+    (loop,) = counts["loop_bodies"]
+    assert loop["kernels"] == sum(loop["kernel_ops"].values()) >= 1
+    # The body's launches are among the whole program's.
+    for op, n in loop["kernel_ops"].items():
+        assert counts["kernel_ops"][op] >= n
