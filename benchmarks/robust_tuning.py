@@ -392,6 +392,22 @@ def main(argv=None) -> dict:
     dev = jax.devices()[0]
     n_ics = int(ics.vx.shape[0])
     entries, checks = [], {}
+    out = Path(args.out)
+    stem = f"robust_tuning-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
+    stem += f"-{args.tag}" if args.tag else ""
+    partial = out / f"{stem}.partial.json"
+
+    def save_partial() -> None:
+        """The methods finished so far (before the Table 3 verdicts), so a run stopped
+        part-way keeps them; removed once the full result is written."""
+        out.mkdir(parents=True, exist_ok=True)
+        tmp = partial.with_name(partial.name + ".tmp")
+        tmp.write_text(json.dumps({
+            "benchmark": "robust tuning at equal wall time (partial: methods finished "
+                         "so far, without the Table 3 verdicts)", **run_environment(),
+            "methods": entries, "truncation_check": checks, "args": vars(args)},
+            indent=1, default=float))
+        tmp.replace(partial)
     for space_name in spaces:
         per_arm, pd = SEARCH_SPACES[space_name]
         space = search_space(space_name, scenario.arms.n_arms)
@@ -500,6 +516,7 @@ def main(argv=None) -> dict:
                                       "best": tr.best}})
             print(json.dumps({k: v for k, v in entries[-1].items()
                               if k not in ("trace", "best_params")}), flush=True)
+            save_partial()
         if args.check_truncation and args.differentiated_s is not None:
             checks[space_name] = truncation_check(bundle, options, ev, starts, ics,
                                                   args.alpha, args.differentiated_s)
@@ -517,9 +534,6 @@ def main(argv=None) -> dict:
     counts = table3_pass_counts(scenario, all_sets, table3_layout(),
                                 duration=args.verdict_duration)
     verdict_s = time.perf_counter() - t0
-    out = Path(args.out)
-    stem = f"robust_tuning-{dev.device_kind.replace(' ', '-')}-{datetime.date.today()}"
-    stem += f"-{args.tag}" if args.tag else ""
     # Each set's gain tables (the entries', then the defaults'), for files and Monte Carlo.
     set_tables = [tables_from_gains(jax.tree_util.tree_map(lambda x: np.asarray(x)[i],
                                                             all_sets))
@@ -569,6 +583,7 @@ def main(argv=None) -> dict:
         "args": vars(args)}
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=float))
+    partial.unlink(missing_ok=True)
     from diffcapture import entry_labels
 
     draw_figure(result, out / f"{stem}.png")

@@ -258,6 +258,28 @@ def test_truncated_rollout_keeps_the_primal_and_a_gradient(bundle, scenario):
     assert np.isfinite(tangent) and tangent != 0.0
 
 
+def test_benchmark_keeps_finished_methods_when_stopped(tmp_path, monkeypatch):
+    """A run stopped after its searches (here: the verdicts fail) keeps each finished
+    method in the partial file."""
+    import diffcapture
+    import robust_tuning
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(diffcapture, "table3_pass_counts", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        robust_tuning.main([
+            "--spaces", "impedance", "--methods", "random search,CMA-ES",
+            "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
+            "--population", "3", "--ics", "samples:1", "--mc-samples", "2",
+            "--out", str(tmp_path)])
+    (partial,) = tmp_path.glob("*.partial.json")
+    saved = json.loads(partial.read_text())
+    assert [m["method"] for m in saved["methods"]] == ["random search", "CMA-ES"]
+    assert all(np.isfinite(m["best_objective"]) for m in saved["methods"])
+
+
 def test_benchmark_json_schema_on_a_tiny_run(scenario, tmp_path):
     import robust_tuning
 
@@ -292,6 +314,7 @@ def test_benchmark_json_schema_on_a_tiny_run(scenario, tmp_path):
         np.testing.assert_allclose(m["montecarlo_interval"], wilson_interval(int(k), 2),
                                    rtol=EXACT)
     assert saved["montecarlo"]["n_samples"] == 2
+    assert not list(tmp_path.glob("*.partial.json"))  # replaced by the full result
     assert 0.0 <= saved["montecarlo"]["defaults_success"] <= 1.0
     # --replot draws the figure again from the JSON alone
     png = next(tmp_path.glob("*.png"))
