@@ -269,14 +269,16 @@ def test_benchmark_keeps_finished_methods_when_stopped(tmp_path, monkeypatch):
 
     monkeypatch.setattr(diffcapture, "table3_pass_counts", stopped)
     with pytest.raises(KeyboardInterrupt):
+        # Two seeds of one method (CMA-ES would need the optional evosax).
         robust_tuning.main([
-            "--spaces", "impedance", "--methods", "random search,CMA-ES",
+            "--spaces", "impedance", "--methods", "random search", "--repeats", "2",
             "--duration", str(TINY), "--verdict-duration", str(TINY), "--budget-s", "0.01",
             "--population", "3", "--ics", "samples:1", "--mc-samples", "2",
             "--out", str(tmp_path)])
     (partial,) = tmp_path.glob("*.partial.json")
     saved = json.loads(partial.read_text())
-    assert [m["method"] for m in saved["methods"]] == ["random search", "CMA-ES"]
+    assert [(m["method"], m["seed"]) for m in saved["methods"]] == [
+        ("random search", 0), ("random search", 1)]
     assert all(np.isfinite(m["best_objective"]) for m in saved["methods"])
 
 
