@@ -311,6 +311,7 @@ def main(argv=None):
 
     from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
                              build_model, make_gains, step_stages)
+    from diffcapture.outputs import write_text_file
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = apply_overrides(Scenario(), args.overrides)
@@ -346,9 +347,7 @@ def main(argv=None):
                       "fusions", "kernels", "custom_calls", "while_loops", "us_per_step")},
                   "stages": stages, "rollout": rollouts, "trace": trace}
         out_path.parent.mkdir(parents=True, exist_ok=True)
-        partial = out_path.with_name(out_path.name + ".partial")
-        partial.write_text(json.dumps(result, indent=2) + "\n")
-        partial.replace(out_path)
+        write_text_file(out_path, json.dumps(result, indent=2) + "\n", record=False)
 
     for name, f, fargs in step_stages(bundle, dtype):
         if wanted and name not in wanted and name not in ("null", "null.data", "step"):

@@ -347,6 +347,7 @@ def main(argv=None) -> dict:
                              SEARCH_SPACES, layout_feasible, table3_layout,
                              table3_pass_counts, gains_toml_text, tables_from_gains,
                              run_environment, objective_states, apply_overrides)
+    from diffcapture.outputs import write_text_file
 
     spaces = [s for s in args.spaces.split(",") if s]
     methods = [m for m in args.methods.split(",") if m]
@@ -401,13 +402,11 @@ def main(argv=None) -> dict:
         """The methods finished so far (before the Table 3 verdicts), so a run stopped
         part-way keeps them; removed once the full result is written."""
         out.mkdir(parents=True, exist_ok=True)
-        tmp = partial.with_name(partial.name + ".tmp")
-        tmp.write_text(json.dumps({
+        write_text_file(partial, json.dumps({
             "benchmark": "robust tuning at equal wall time (partial: methods finished "
                          "so far, without the Table 3 verdicts)", **run_environment(),
             "methods": entries, "truncation_check": checks, "args": vars(args)},
-            indent=1, default=float))
-        tmp.replace(partial)
+            indent=1, default=float), record=False)
     for space_name in spaces:
         per_arm, pd = SEARCH_SPACES[space_name]
         space = search_space(space_name, scenario.arms.n_arms)

@@ -40,6 +40,7 @@ def main() -> None:
     args = ap.parse_args()
     from diffcapture import (Scenario, apply_overrides, fine_layout, run_applicability,
                              run_environment, run_grid, scenario_gains, table2_grid)
+    from diffcapture.outputs import write_text_file
 
     scenario = apply_overrides(Scenario(), args.overrides)
     dev = jax.devices()[0]
@@ -55,9 +56,7 @@ def main() -> None:
                "dynamics": scenario.simulation.dynamics,
                "duration_s": args.duration or scenario.simulation.duration, **res}
         path.mkdir(parents=True, exist_ok=True)
-        partial = name.with_name(name.name + ".partial")
-        partial.write_text(json.dumps(out, indent=1))
-        partial.replace(name)
+        write_text_file(name, json.dumps(out, indent=1), record=False)
         return name
 
     grid = table2_grid(scenario)

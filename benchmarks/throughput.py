@@ -147,6 +147,7 @@ def main(argv=None):
                              build_model, forward_value_and_grad, initial_state,
                              make_gains, make_template, physics_step, scenario_to_dict,
                              simulate)
+    from diffcapture.outputs import write_text_file
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = apply_overrides(Scenario(), args.overrides)
@@ -184,9 +185,7 @@ def main(argv=None):
 
     def save():
         out_path.parent.mkdir(parents=True, exist_ok=True)
-        partial = out_path.with_name(out_path.name + ".partial")
-        partial.write_text(json.dumps(result, indent=2) + "\n")
-        partial.replace(out_path)
+        write_text_file(out_path, json.dumps(result, indent=2) + "\n", record=False)
 
     save()
     rng = np.random.default_rng(0)

@@ -25,4 +25,5 @@ def test_rows_finished_before_a_failure_are_on_disk(tmp_path):
     assert [row["batch"] for row in run["forward"]] == [1]
     assert run["forward"][0]["finite"] and run["gradient"] == []
     assert result["host"]["device_kind"]
-    assert not list(tmp_path.glob("*.partial"))
+    # Written atomically: no temporary file is left beside it.
+    assert [p.name for p in tmp_path.iterdir()] == ["throughput.json"]

@@ -150,10 +150,11 @@ def penalty_contact(bundle: ModelBundle, d: mjx.Data, params=None):
         lambda p, v, w, c, bc, br, bh, bv, bw, bcom: _point_contacts(
             params, p[None], (v, w, c), (bc, br, bh), (bv, bw, bcom)))(*batch)
     f_pts, signed = f_pts[:, 0].reshape(n, 2, 4, 2), signed[:, 0].reshape(n, 2, 4)
-    # Each body's planar wrench (f_x, f_y, tau_z) about its centre of mass, equal and
+    # Each body's wrench (f_x, f_y, 0, 0, 0, tau_z) about its centre of mass, equal and
     # opposite at each point, summed here and placed once (no scatter into xfrc).
     wrenches, forces, gaps = {}, [], []
     target_body = int(lay.target_body)
+    out_of_plane = jnp.zeros(3, d.qpos.dtype)  # f_z, tau_x, tau_y
     for k in range(n):
         body, p_center = plates[k], poses[k][0]
         pts = batch[0].reshape(n, 8, 2)[k]
@@ -161,16 +162,15 @@ def penalty_contact(bundle: ModelBundle, d: mjx.Data, params=None):
         f_total = total(f_plate)
         tau_plate = total(cross2(pts - p_center, f_plate))
         tau_target = total(cross2(pts - t_center, -f_plate))
-        for b, w in ((body, jnp.concatenate([f_total, tau_plate[None]])),
-                     (target_body, jnp.concatenate([-f_total, tau_target[None]]))):
+        for b, w in ((body, jnp.concatenate([f_total, out_of_plane, tau_plate[None]])),
+                     (target_body,
+                      jnp.concatenate([-f_total, out_of_plane, tau_target[None]]))):
             wrenches[b] = wrenches[b] + w if b in wrenches else w
         forces.append(f_total)
         gaps.append(smallest(signed[k]))
     bodies = sorted(wrenches)
-    planar_wrench = jnp.stack([wrenches[b] for b in bodies])
-    zeros = jnp.zeros((len(bodies), 3), d.qpos.dtype)
-    rows = jnp.concatenate([planar_wrench[:, :2], zeros, planar_wrench[:, 2:]], axis=1)
-    xfrc = place(rows.astype(d.qpos.dtype), bodies, m.nbody)
+    xfrc = place(jnp.stack([wrenches[b] for b in bodies]).astype(d.qpos.dtype), bodies,
+                 m.nbody)
     return xfrc, jnp.stack(forces), jnp.stack(gaps)
 
 
