@@ -13,8 +13,9 @@ controller's parts, actuation, solve_m, Euler) it reports, from the optimised HL
 and, for the step, each fusion's source modules (from the stack frames XLA keeps in the
 metadata: `fusion_sources`, `fusions_by_modules`), which says which code the kernels
 that remain come from; and the time of each stage alone in a `lax.scan` of --steps
-steps at batch 1 (median of --repeats runs; each step's inputs depend on the previous step's outputs, so nothing is
-hoisted out of the loop; the `null` stage is that harness alone). The chunked rollout
+steps at batch 1 (median of --repeats runs; each step's inputs depend on the previous
+step's outputs, so nothing is hoisted out of the loop; the `null` stage is that harness
+alone). The chunked rollout
 (`Rollout`, the step with its accumulators) is timed too. With --trace, a profiler trace
 of --trace-steps rollout steps is written under --out and the device events in it are
 counted per step (GPU kernels, where the trace names them).
@@ -158,9 +159,9 @@ def fusion_sources(text: str) -> list[dict]:
     """Which source modules each kernel-launching fusion of the compiled module draws
     on: for every `fusion` that `hlo_counts` counts, the innermost source file of each
     instruction inside its fused computation, by the stack frames XLA keeps in the
-    metadata. A fusion that draws on several modules
-    (contact.py and control.py, say) merged work across them; one that draws on one
-    module is a piece of that module the compiler kept apart."""
+    metadata, with the fusion's kind and root opcode. A fusion that draws on several
+    modules (contact.py and control.py, say) merged work across them; one that draws on
+    one module is a piece of that module the compiler kept apart."""
     lines = text.splitlines()
     files = {k: v.strip('"').rsplit("/", 1)[-1] for k, v in
              _numbered_table(lines, "FileNames").items()}
@@ -204,16 +205,21 @@ def source_summary(text: str) -> dict:
             "fusions_by_root": dict(roots.most_common())}
 
 
-def compiled_counts(jax, f, args, sources: bool = False) -> dict:
+def compiled_counts(jax, f, args, sources: bool = False,
+                    hlo_file: Path | None = None) -> dict:
     """`hlo_counts` of f compiled for these args, its compile time and, with
-    `sources`, each fusion's source modules and the number of fusions per set of them."""
+    `sources`, each fusion's source modules and the number of fusions per set of them;
+    the optimised HLO is written to `hlo_file` when one is given."""
     t0 = time.perf_counter()
     compiled = jax.jit(f).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
     text = compiled.as_text()
+    if hlo_file is not None:
+        _write_hlo(hlo_file, text)
     out = hlo_counts(text)
     if sources:
         out.update(source_summary(text))
-    out["compile_s"] = time.perf_counter() - t0
+    out["compile_s"] = compile_s
     return out
 
 
@@ -278,10 +284,10 @@ def count_trace_events(trace_dir: Path, steps: int) -> dict:
             counts[key] += 1
             names[key][e.get("name", "")] += 1
             busy[key] += float(e.get("dur", 0.0))
-    # The busiest threads' event names (kernels, copies, host-side thunks) per step:
-    # which launches a step is made of.
-    # busy_us_per_step: the summed durations (us) of the thread's events, a step; on a
-    # GPU stream, the time its kernels ran, against the step's wall time the gaps.
+    # Per thread and step: busy_us_per_step, the summed durations (us) of its events (on
+    # a GPU stream the time kernels ran; against the step's wall time, the gaps), and for
+    # the three busiest the event names (kernels, copies, host-side thunks): which
+    # launches a step is made of.
     rows = [{"process": p, "thread": t, "events": n, "per_step": n / steps,
              "busy_us_per_step": busy[(p, t)] / steps,
              **({"names_per_step": {k: v / steps for k, v in
@@ -292,10 +298,9 @@ def count_trace_events(trace_dir: Path, steps: int) -> dict:
             "gpu_events_per_step": sum(r["per_step"] for r in gpu) if gpu else None}
 
 
-def _write_hlo(folder: str, name: str, text: str) -> None:
-    path = Path(folder)
-    path.mkdir(parents=True, exist_ok=True)
-    (path / f"{name}.hlo.txt").write_text(text)
+def _write_hlo(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
 
 
 def main(argv=None):
@@ -372,10 +377,9 @@ def main(argv=None):
     # every operation (the dots become batched dots, the factorisations batched ones).
     f, fargs = next((f, a) for n, f, a in step_stages(bundle, dtype) if n == "step")
     one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], fargs)
-    counts = compiled_counts(jax, jax.vmap(f), one)
-    if args.hlo_out:
-        _write_hlo(args.hlo_out, "step-vmap-batch1",
-                   jax.jit(jax.vmap(f)).lower(*one).compile().as_text())
+    hlo_dir = Path(args.hlo_out) if args.hlo_out else None
+    counts = compiled_counts(jax, jax.vmap(f), one,
+                             hlo_file=hlo_dir and hlo_dir / "step-vmap-batch1.hlo.txt")
     t, runs = median_time(jax, scan_timer(jax, jnp, jax.vmap(f), one, args.steps), one,
                           args.repeats)
     stages.append({"stage": "step.vmap_batch1", "harness": "null", **counts,
@@ -408,9 +412,9 @@ def main(argv=None):
                "runs_us_per_step": [r / args.steps * 1e6 for r in runs]}
         print(f"  rollout unroll {unroll}: {row['us_per_step']:.1f} us a step "
               f"(first call {first:.1f} s)", flush=True)
-        if args.hlo_out:
+        if hlo_dir:
             text = roll.lower_chunk(gains, ics).compile().as_text()
-            _write_hlo(args.hlo_out, f"chunk-unroll{unroll}", text)
+            _write_hlo(hlo_dir / f"chunk-unroll{unroll}.hlo.txt", text)
             row["chunk"] = {**hlo_counts(text), **source_summary(text)}
             bodies = [b["kernel_ops"] for b in row["chunk"]["loop_bodies"]]
             print(f"    chunk: fusions {row['chunk']['fusions']}, kernels "
