@@ -316,7 +316,7 @@ def main(argv=None):
 
     from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
                              build_model, make_gains, step_stages)
-    from diffcapture.outputs import write_text_file
+    from diffcapture import write_text_file
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = apply_overrides(Scenario(), args.overrides)

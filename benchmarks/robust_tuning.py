@@ -347,7 +347,7 @@ def main(argv=None) -> dict:
                              SEARCH_SPACES, layout_feasible, table3_layout,
                              table3_pass_counts, gains_toml_text, tables_from_gains,
                              run_environment, objective_states, apply_overrides)
-    from diffcapture.outputs import write_text_file
+    from diffcapture import write_text_file
 
     spaces = [s for s in args.spaces.split(",") if s]
     methods = [m for m in args.methods.split(",") if m]

@@ -40,7 +40,7 @@ def main() -> None:
     args = ap.parse_args()
     from diffcapture import (Scenario, apply_overrides, fine_layout, run_applicability,
                              run_environment, run_grid, scenario_gains, table2_grid)
-    from diffcapture.outputs import write_text_file
+    from diffcapture import write_text_file
 
     scenario = apply_overrides(Scenario(), args.overrides)
     dev = jax.devices()[0]

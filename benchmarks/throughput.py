@@ -147,7 +147,7 @@ def main(argv=None):
                              build_model, forward_value_and_grad, initial_state,
                              make_gains, make_template, physics_step, scenario_to_dict,
                              simulate)
-    from diffcapture.outputs import write_text_file
+    from diffcapture import write_text_file
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = apply_overrides(Scenario(), args.overrides)

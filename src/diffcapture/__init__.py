@@ -75,7 +75,7 @@ _PUBLIC = {
     "plot_search_traces": "plots.search", "entry_labels": "plots.search",
     "step_stages": "stages", "profile_state": "stages",
     "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",
-    "write_history_csv": "reports.tuning",
+    "write_history_csv": "reports.tuning", "write_text_file": "outputs",
     "plot_maps": "plots.maps", "plot_history": "plots.tuning",
     "CHOICES": "calibration", "sample_design": "calibration",
     "run_calibration": "calibration", "CalibrationResult": "calibration",
