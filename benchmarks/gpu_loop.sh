@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# The time loop's cost on one GPU, for issue 18's batch-1 target: the fused rollout's
+# step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain, with
+# two and four controller periods an iteration (simulation.scan_unroll), and with XLA's
+# while loops captured in the CUDA graph as well; then, with whichever was fastest, the
+# forward-mode gradient of the full 60 s capture, the step profile (HLO, trace) and the
+# Table 2 grid with the 10 x 10 map. Each command runs under its own limit and under what
+# is left of WALL_S (default 560) so a slow compilation cannot take the others with it.
+# Output: OUT_DIR/log.txt (each command's output, then each variant's batch-1 step time)
+# and the benchmarks' JSON files.
+# Usage: [WALL_S=560] bash benchmarks/gpu_loop.sh OUT_DIR
+set -u
+here=$(dirname "$0")
+source "$here/gpu_env.sh"
+log="$out/log.txt"; start=$SECONDS; wall=${WALL_S:-560}
+graph_flags="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+run() {  # run LIMIT_S [XLA_EXTRA] COMMAND...: under min(LIMIT_S, what is left), in the log
+  local limit=$1 extra=$2; shift 2
+  local left=$(( wall - (SECONDS - start) ))
+  (( left < limit )) && limit=$left
+  if (( limit < 20 )); then echo "## skipped, no time left: $*" >> "$log"; return; fi
+  echo "## $* ${extra:+(XLA_FLAGS +$extra) }(limit ${limit} s, at ${SECONDS} s)" >> "$log"
+  XLA_FLAGS="$XLA_FLAGS $extra" timeout "$limit" "$@" >> "$log" 2>&1
+  echo "## exit $?" >> "$log"
+}
+batch1() {  # the batch-1 step of the throughput file with this tag, in microseconds
+  python3 - "$out" "$1" <<'PY'
+import glob, json, sys
+for f in glob.glob(f"{sys.argv[1]}/throughput-*-loop-{sys.argv[2]}.json"):
+    rows = json.load(open(f))["runs"][0]["forward"]
+    print(f"{[r for r in rows if r['batch'] == 1][0]['step_latency_ms'] * 1e3:.2f}")
+PY
+}
+fused="--set simulation.dynamics=fused"
+tp="python3 $here/throughput.py --batches 1 --steps 1000 --repeats 3 $fused"
+run 100 "" $tp --baseline-steps 1000 --tag loop-plain --out "$out"
+run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
+run 60 "$graph_flags" $tp --tag loop-graph --out "$out"
+run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
+best=plain; best_us=""
+for v in plain unroll2 graph unroll4; do
+  us=$(batch1 $v); echo "batch-1 step, $v: ${us:-no result} us" >> "$log"
+  if [ -n "$us" ] && { [ -z "$best_us" ] || python3 -c "import sys; sys.exit(not $us < $best_us)"; }; then
+    best=$v; best_us=$us
+  fi
+done
+echo "fastest: $best" >> "$log"
+extra_flags=""; extra_set=""
+case $best in
+  unroll2) extra_set="--set simulation.scan_unroll=2";;
+  unroll4) extra_set="--set simulation.scan_unroll=4";;
+  graph) extra_flags=$graph_flags;;
+esac
+run 150 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
+  --gradient forward $fused $extra_set --out "$out/tune_speed-60s-forward-fused-loop-$best.json"
+run 120 "$extra_flags" python3 $here/profile_step.py --stages step --steps 1000 --repeats 3 \
+  --trace $fused $extra_set --hlo-out "$out/hlo" --tag fused-loop-$best --out "$out"
+gzip -rq "$out/hlo" 2>/dev/null
+run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set \
+  --tag fused-loop-$best --out "$out"
+echo "## done at ${SECONDS} s" >> "$log"
