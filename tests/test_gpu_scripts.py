@@ -1,6 +1,6 @@
 """The GPU scripts of benchmarks/ are sound before a GPU ever runs them.
 
-They run on machines lent for minutes, where a typo costs the whole call. So, on the CPU:
+GPU time is scarce, and a typo in one of them costs the whole run. So, on the CPU:
 bash parses every script, every benchmark a script runs exists, and every option a
 script passes to one is an option that benchmark's argument parser knows.
 """
