@@ -30,7 +30,7 @@ run 150 python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 
   $fused --hlo-out "$out/hlo" --tag dynamics-fused-latency --out "$out"
 gzip -rq "$out/hlo" 2>/dev/null
 # The whole time loop as one CUDA graph (while loops captured too), batch 1 only.
-XLA_FLAGS="$XLA_FLAGS --xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+XLA_FLAGS="$XLA_FLAGS $while_graph_flag" \
   run 60 python3 benchmarks/throughput.py --batches 1 --steps 1000 --repeats 3 $fused \
   --tag dynamics-fused-while-graph --out "$out"
 run 120 python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 \

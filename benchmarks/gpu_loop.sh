@@ -13,7 +13,6 @@ set -u
 here=$(dirname "$0")
 source "$here/gpu_env.sh"
 log="$out/log.txt"; start=$SECONDS; wall=${WALL_S:-560}
-graph_flags="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 run() {  # run LIMIT_S [XLA_EXTRA] COMMAND...: under min(LIMIT_S, what is left), in the log
   local limit=$1 extra=$2; shift 2
   local left=$(( wall - (SECONDS - start) ))
@@ -23,33 +22,38 @@ run() {  # run LIMIT_S [XLA_EXTRA] COMMAND...: under min(LIMIT_S, what is left),
   XLA_FLAGS="$XLA_FLAGS $extra" timeout "$limit" "$@" >> "$log" 2>&1
   echo "## exit $?" >> "$log"
 }
-batch1() {  # the batch-1 step of the throughput file with this tag, in microseconds
-  python3 - "$out" "$1" <<'PY'
-import glob, json, sys
-for f in glob.glob(f"{sys.argv[1]}/throughput-*-loop-{sys.argv[2]}.json"):
-    rows = json.load(open(f))["runs"][0]["forward"]
-    print(f"{[r for r in rows if r['batch'] == 1][0]['step_latency_ms'] * 1e3:.2f}")
-PY
-}
 fused="--set simulation.dynamics=fused"
 tp="python3 $here/throughput.py --batches 1 --steps 1000 --repeats 3 $fused"
 run 100 "" $tp --baseline-steps 1000 --tag loop-plain --out "$out"
 run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
-run 60 "$graph_flags" $tp --tag loop-graph --out "$out"
+run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
 run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
-best=plain; best_us=""
-for v in plain unroll2 graph unroll4; do
-  us=$(batch1 $v); echo "batch-1 step, $v: ${us:-no result} us" >> "$log"
-  if [ -n "$us" ] && { [ -z "$best_us" ] || python3 -c "import sys; sys.exit(not $us < $best_us)"; }; then
-    best=$v; best_us=$us
-  fi
-done
+# Each variant's batch-1 step in the log; the fastest (plain when none finished) in $best.
+best=$(python3 - "$out" plain unroll2 graph unroll4 2>> "$log" <<'PY'
+import glob, json, sys
+out, variants = sys.argv[1], sys.argv[2:]
+us = {}
+for v in variants:
+    for f in glob.glob(f"{out}/throughput-*-loop-{v}.json"):
+        try:  # a run cut short may leave a file without its batch-1 row
+            rows = json.load(open(f))["runs"][0]["forward"]
+            us[v] = next(r for r in rows if r["batch"] == 1)["step_latency_ms"] * 1e3
+        except (OSError, ValueError, LookupError, StopIteration):
+            pass
+with open(f"{out}/log.txt", "a") as log:
+    for v in variants:
+        print(f"batch-1 step, {v}: " + (f"{us[v]:.2f} us" if v in us else "no result"),
+              file=log)
+print(min(us, key=us.get) if us else "plain")
+PY
+)
+best=${best:-plain}
 echo "fastest: $best" >> "$log"
 extra_flags=""; extra_set=""
 case $best in
   unroll2) extra_set="--set simulation.scan_unroll=2";;
   unroll4) extra_set="--set simulation.scan_unroll=4";;
-  graph) extra_flags=$graph_flags;;
+  graph) extra_flags=$while_graph_flag;;
 esac
 run 150 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
   --gradient forward $fused $extra_set --out "$out/tune_speed-60s-forward-fused-loop-$best.json"

@@ -54,6 +54,13 @@ def _help(name: str) -> str:
     return run.stdout
 
 
+def _unknown_options(name: str, options: list[str]) -> list[str]:
+    """The options that benchmark `name`'s --help does not list as a whole word."""
+    text = _help(name)
+    return [o for o in options
+            if not re.search(rf"(?<![\w-]){re.escape(o)}(?![\w-])", text)]
+
+
 def test_every_gpu_script_is_found():
     assert {p.name for p in SCRIPTS} >= {"gpu_env.sh", "gpu_latency.sh", "gpu_loop.sh"}
 
@@ -68,9 +75,7 @@ def test_script_parses(script):
 def test_script_runs_existing_benchmarks_with_known_options(script):
     for name, options in _commands(script.read_text()):
         assert (ROOT / "benchmarks" / name).is_file(), f"{script.name} runs missing {name}"
-        text = _help(name)
-        unknown = [o for o in options if not re.search(rf"(?<![\w-]){re.escape(o)}(?![\w-])",
-                                                         text)]
+        unknown = _unknown_options(name, options)
         assert not unknown, f"{script.name}: {name} does not take {unknown}"
 
 
@@ -79,7 +84,7 @@ def test_option_check_catches_a_wrong_option():
     text = "python3 benchmarks/throughput.py --batches 1 --stepz 1000 --out x\n"
     (name, options), = _commands(text)
     assert name == "throughput.py" and options == ["--batches", "--stepz", "--out"]
-    assert not re.search(r"(?<![\w-])--stepz(?![\w-])", _help(name))
+    assert _unknown_options(name, options) == ["--stepz"]
     # A command kept in a variable is checked where it runs, with what is added there.
     text = 'f="--set a=b"\ntp="python3 $here/sweep_speed.py --map 2 2 $f"\nrun 9 $tp --tagz x\n'
     assert _commands(text)[-1] == ("sweep_speed.py", ["--map", "--set", "--tagz"])
