@@ -5,7 +5,7 @@ by +-h in log space, one Table 3-layout cell, one batch.
         --out docs/results/drift-sensitivity-14-cells-10cms-2degs-cpu/drift_sensitivity.json
 
 The sets that pass most Table 3 cells fail the rest on a drift along the plates' faces
-(README, "What is left in those 7 cells is a sideways drift"). This asks, at one such
+(docs/robust-tuning.md, "... a sideways drift"). This asks, at one such
 cell, how the target's final sideways velocity and the margins of requirements 4 (target
 motion) and 6 (actuators) answer to each gain: the set itself and the set with gain j
 multiplied by exp(+-h), for every gain of the per-arm+pd space (16 gains, so 33 rollouts
