@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The time loop's cost on one GPU, for issue 18's batch-1 target: the fused rollout's
 # step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain, with
-# two and four controller periods an iteration (simulation.scan_unroll), and with XLA's
-# while loops captured in the CUDA graph as well; then, with whichever was fastest, the
+# four controller periods an iteration (simulation.scan_unroll), with XLA's while loops
+# captured in the CUDA graph as well, and with two periods; then, with whichever was fastest, the
 # forward-mode gradient of the full 60 s capture, the step profile (HLO, trace) and the
 # Table 2 grid with the 10 x 10 map. Each command runs under its own limit and under what
 # is left of WALL_S (default 560) so a slow compilation cannot take the others with it.
@@ -24,12 +24,15 @@ run() {  # run LIMIT_S [XLA_EXTRA] COMMAND...: under min(LIMIT_S, what is left),
 }
 fused="--set simulation.dynamics=fused"
 tp="python3 $here/throughput.py --batches 1 --steps 1000 --repeats 3 $fused"
+# The variant expected to gain most (four periods an iteration: about 12 of the 16 us a
+# batch-1 iteration costs, docs/benchmarks.md) and the one never timed come before two
+# periods, so a call cut short still answers the question.
 run 100 "" $tp --baseline-steps 1000 --tag loop-plain --out "$out"
-run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
-run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
 run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
+run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
+run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
 # Each variant's batch-1 step in the log; the fastest (plain when none finished) in $best.
-best=$(python3 - "$out" plain unroll2 graph unroll4 2>> "$log" <<'PY'
+best=$(python3 - "$out" plain unroll4 graph unroll2 2>> "$log" <<'PY'
 import glob, json, sys
 out, variants = sys.argv[1], sys.argv[2:]
 us = {}
