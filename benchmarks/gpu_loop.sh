@@ -2,10 +2,11 @@
 # The time loop's cost on one GPU, for issue 18's batch-1 target: the fused rollout's
 # step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain, with
 # four controller periods an iteration (simulation.scan_unroll), with XLA's while loops
-# captured in the CUDA graph as well, and with two periods; then, with whichever was fastest, the
-# forward-mode gradient of the full 60 s capture, the step profile (HLO, trace) and the
-# Table 2 grid with the 10 x 10 map. Each command runs under its own limit and under what
-# is left of WALL_S (default 560) so a slow compilation cannot take the others with it.
+# captured in the CUDA graph as well, and with two periods; then, with whichever was
+# fastest, the forward-mode gradient of the full 60 s capture, the step profile (HLO,
+# trace) and the Table 2 grid with the 10 x 10 map. Each command runs under its own
+# limit and under what is left of WALL_S (default 560) so a slow compilation cannot take
+# the others with it.
 # Output: OUT_DIR/log.txt (each command's output, then each variant's batch-1 step time)
 # and the benchmarks' JSON files.
 # Usage: [WALL_S=560] bash benchmarks/gpu_loop.sh OUT_DIR

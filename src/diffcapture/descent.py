@@ -63,10 +63,10 @@ class SmoothedGradient:
     Why: the 60 s capture's objective is only piecewise smooth. Its pathwise (autodiff)
     gradient is exact but holds over less than 1e-5 in log-gain units, while the
     objective's useful trend shows at steps of about 0.01-0.05 (docs/robust-tuning.md,
-    "Why Adam's steps ... fail"). Smoothing at that scale gives the trend's direction, the jumps included,
-    and needs no differentiable objective, so it also works with the `cells` aggregate
-    and the clip. `evaluations_per_point` (1 + 2 `pairs`) is what one call costs a point;
-    `line_search_descent` reads it for its rollout count."""
+    "Why Adam's steps ... fail"). Smoothing at that scale gives the trend's direction,
+    the jumps included, and needs no differentiable objective, so it also works with the
+    `cells` aggregate and the clip. `evaluations_per_point` (1 + 2 `pairs`) is what one
+    call costs a point; `line_search_descent` reads it for its rollout count."""
 
     def __init__(self, evaluate: PopulationEvaluator, sigma: float, pairs: int,
                  seed: int = 0, box=None):
@@ -134,15 +134,16 @@ def line_search_descent(evaluate: PopulationEvaluator,
     Why not a fixed step (Adam): the objective of a 60 s capture is only piecewise
     smooth. At a set CMA-ES found, its exact gradient held over less than 1e-5 along -g,
     and the objective fell only between steps of about 0.01 and 0.05
-    (docs/robust-tuning.md, "Why Adam's steps ... fail"). The gradient gives a direction; the batch tries several step sizes
-    along it for the cost of one forward evaluation. What one gradient call costs a point,
-    in rollouts of every objective state, is the gradient's `evaluations_per_point` if it
-    has one (`SmoothedGradient`), else 1 (the Tuner's forward mode), for the trace's
-    rollout count. The gradient's `neighbours` (points and losses it evaluated besides x,
-    if it has them) go into the trace with the candidates: a better neighbour counts as
-    found, but the point still moves only along the line. `trace` continues an earlier
-    search's trace (a hybrid's first phase); pass its last wall time and rollouts as
-    `offset_s` and `offset_rollouts`."""
+    (docs/robust-tuning.md, "Why Adam's steps ... fail"). The gradient gives a
+    direction; the batch tries several step sizes along it for the cost of one forward
+    evaluation. What one gradient call costs a point, in rollouts of every objective
+    state, is the gradient's `evaluations_per_point` if it has one (`SmoothedGradient`),
+    else 1 (the Tuner's forward mode), for the trace's rollout count. The gradient's
+    `neighbours` (points and losses it evaluated besides x, if it has them) go into the
+    trace with the candidates: a better neighbour counts as found, but the point still
+    moves only along the line. `trace` continues an earlier search's trace (a hybrid's
+    first phase); pass its last wall time and rollouts as `offset_s` and
+    `offset_rollouts`."""
     if not steps or min(steps) <= 0 or not shrink > 1:
         raise ValueError(f"steps {steps!r} / shrink {shrink!r}: allowed steps > 0 and "
                          "shrink > 1")
