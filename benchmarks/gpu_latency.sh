@@ -10,29 +10,21 @@
 # Usage: bash benchmarks/gpu_latency.sh OUT_DIR
 set -u
 source "$(dirname "$0")/gpu_env.sh"
-log="$out/log.txt"
 fused="--set simulation.dynamics=fused"
-run() {  # run LIMIT_S COMMAND...: the command under a time limit, its output in the log
-  local limit=$1; shift
-  echo "## $* (limit ${limit} s)" >> "$log"
-  timeout "$limit" "$@" >> "$log" 2>&1
-  echo "## exit $?" >> "$log"
-}
-run 100 python3 benchmarks/throughput.py --batches 1,65536 --steps 1000 --repeats 3 \
+run 100 "" python3 benchmarks/throughput.py --batches 1,65536 --steps 1000 --repeats 3 \
   --gradient-batches 1 --gradient-modes forward --gradient-steps 1000 --baseline-steps 1000 \
   $fused --tag dynamics-fused-latency --out "$out"
-run 90 python3 benchmarks/sweep_speed.py --map 10 10 $fused --tag dynamics-fused-latency \
+run 90 "" python3 benchmarks/sweep_speed.py --map 10 10 $fused --tag dynamics-fused-latency \
   --out "$out"
 # Its first call compiled for more than 80 s on one H200 (2026-12-20).
-run 150 python3 benchmarks/tune_speed.py --duration 60 --float32 --repeats 1 \
+run 150 "" python3 benchmarks/tune_speed.py --duration 60 --float32 --repeats 1 \
   --gradient forward $fused --out "$out/tune_speed-60s-forward-dynamics-fused.json"
-run 150 python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 --trace \
+run 150 "" python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 --trace \
   $fused --hlo-out "$out/hlo" --tag dynamics-fused-latency --out "$out"
 gzip -rq "$out/hlo" 2>/dev/null
 # The whole time loop as one CUDA graph (while loops captured too), batch 1 only.
-XLA_FLAGS="$XLA_FLAGS $while_graph_flag" \
-  run 60 python3 benchmarks/throughput.py --batches 1 --steps 1000 --repeats 3 $fused \
-  --tag dynamics-fused-while-graph --out "$out"
-run 120 python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 \
+run 60 "$while_graph_flag" python3 benchmarks/throughput.py --batches 1 --steps 1000 \
+  --repeats 3 $fused --tag dynamics-fused-while-graph --out "$out"
+run 120 "" python3 benchmarks/profile_step.py --stages step --steps 1000 --repeats 3 \
   --unroll 2 $fused --hlo-out "$out/hlo-unroll2" --tag dynamics-fused-unroll2 --out "$out"
 gzip -rq "$out/hlo-unroll2" 2>/dev/null

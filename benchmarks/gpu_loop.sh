@@ -13,16 +13,7 @@
 set -u
 here=$(dirname "$0")
 source "$here/gpu_env.sh"
-log="$out/log.txt"; start=$SECONDS; wall=${WALL_S:-560}
-run() {  # run LIMIT_S [XLA_EXTRA] COMMAND...: under min(LIMIT_S, what is left), in the log
-  local limit=$1 extra=$2; shift 2
-  local left=$(( wall - (SECONDS - start) ))
-  (( left < limit )) && limit=$left
-  if (( limit < 20 )); then echo "## skipped, no time left: $*" >> "$log"; return; fi
-  echo "## $* ${extra:+(XLA_FLAGS +$extra) }(limit ${limit} s, at ${SECONDS} s)" >> "$log"
-  XLA_FLAGS="$XLA_FLAGS $extra" timeout "$limit" "$@" >> "$log" 2>&1
-  echo "## exit $?" >> "$log"
-}
+wall=${WALL_S:-560}  # seconds since the script started, for `run` (gpu_env.sh)
 fused="--set simulation.dynamics=fused"
 tp="python3 $here/throughput.py --batches 1 --steps 1000 --repeats 3 $fused"
 # The variant expected to gain most (four periods an iteration: about 12 of the 16 us a
