@@ -16,7 +16,7 @@ from diffcapture.conditions import TargetInitialState
 from diffcapture.control import make_gains
 from diffcapture.mjcf import build_model
 from diffcapture.rollout import Rollout
-from diffcapture.smallmath import dot, every, matvec, place, smallest, total
+from diffcapture.smallmath import dot, every, matvec, pick, place, smallest, total
 
 EPS = np.finfo(np.float64).eps
 # The rollout of the two forms: the summation order differs, and 60 steps of stiff
@@ -92,6 +92,34 @@ def test_place_refuses_ambiguous_or_outside_positions():
         place(rows, [1, 4], 4)
     with pytest.raises(ValueError, match="2 rows of values for 3 positions"):
         place(rows, [0, 1, 2], 4)
+
+
+def test_pick_is_the_gather_it_replaces_bit_for_bit():
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.normal(size=(9, 3, 2)))
+    # Scattered, consecutive (one slice), repeated, two-dimensional and empty positions.
+    for positions in ([7, 0, 4], np.array([2, 3, 4]), [5, 5], np.array([[3, 4, 5], [7, 8, 1]]),
+                      np.zeros(0, int)):
+        got = pick(x, positions)
+        want = x[np.asarray(positions, dtype=int)]
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    for positions in ([7, 0, 4], np.array([[3, 4, 5], [7, 8, 1]])):
+        # No gather left for a GPU to launch on its own, also under vmap.
+        text = jax.jit(jax.vmap(lambda r: pick(r, positions))).lower(x[None]).as_text()
+        assert "gather" not in text
+        assert "gather" in jax.jit(jax.vmap(lambda r: r[np.asarray(positions)])).lower(
+            x[None]).as_text()  # the check can see a gather where there is one
+
+
+def test_pick_refuses_outside_or_non_integer_positions():
+    x = jnp.ones((4, 2))
+    with pytest.raises(ValueError, match=r"in \[0, 4\)"):
+        pick(x, [1, 4])
+    with pytest.raises(ValueError, match=r"in \[0, 4\)"):
+        pick(x, [-1])
+    with pytest.raises(ValueError, match="integers"):
+        pick(x, [0.5])
 
 
 def test_the_choice_follows_the_backend_unless_overridden(monkeypatch):

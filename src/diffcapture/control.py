@@ -27,7 +27,7 @@ from diffcapture.mjx_compat import mjx
 from diffcapture.physics import Plant, scenario_plant
 from diffcapture.pytree import pytree_dataclass
 from diffcapture.scenario import Scenario
-from diffcapture.smallmath import dot, matvec, place, total
+from diffcapture.smallmath import dot, matvec, pick, place, total
 
 
 @pytree_dataclass
@@ -123,8 +123,8 @@ def last_link_endpoint(bundle: ModelBundle, d: mjx.Data, plant: Plant | None = N
     """
     lay = bundle.layout
     plant = plant or scenario_plant(bundle)
-    xy = d.site_xpos[lay.endpoint_sites, :2]
-    angle = (d.qpos[lay.base_dofs[2]] + total(d.qpos[lay.arm_dofs].T)
+    xy = pick(d.site_xpos, lay.endpoint_sites)[:, :2]
+    angle = (d.qpos[int(lay.base_dofs[2])] + total(pick(d.qpos, lay.arm_dofs).T)
              + jnp.asarray(plant.last_link_angle, d.qpos.dtype))
     return jnp.concatenate([xy, angle[:, None]], axis=-1)
 
@@ -167,11 +167,11 @@ def control_inputs(bundle: ModelBundle, d: mjx.Data, plant: Plant | None = None,
     X = last_link_endpoint(bundle, d, plant)
     X0 = jnp.concatenate([jnp.asarray(plant.endpoint_initial_xy, d.qpos.dtype),
                           jnp.asarray(plant.last_link_angle, d.qpos.dtype)[:, None]], -1)
-    axis = d.xmat[lay.last_link_bodies][:, :2, 0]
-    spring_push = d.qfrc_passive[lay.plate_dofs]  # generalized force on the plate slide
+    axis = pick(d.xmat, lay.last_link_bodies)[:, :2, 0]
+    spring_push = pick(d.qfrc_passive, lay.plate_dofs)  # generalized force on the plate slide
     A_el = jnp.concatenate([spring_push[:, None] * axis, jnp.zeros_like(spring_push)[:, None]], -1)
-    e_ll, e_B = X - X0, d.qpos[lay.base_dofs]
-    edot_ll, edot_B = matvec(J, d.qvel), d.qvel[lay.base_dofs]
+    e_ll, e_B = X - X0, pick(d.qpos, lay.base_dofs)
+    edot_ll, edot_B = matvec(J, d.qvel), pick(d.qvel, lay.base_dofs)
     # Measured states: the true ones plus the plant's constant biases (poses) and white
     # noise (poses and velocities); without either (the default) nothing is added. The
     # base attitude that rotates the base forces is the measured one.
@@ -301,9 +301,9 @@ def paper_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.A
     qaccs = jnp.concatenate([base_pd_qacc(gains.base_pd, u, lay)[None],
                              impedance_qaccs(gains.impedance, u, damping)])
     forces = matvec(u.H, qaccs) + bias
-    parts = [base_body_frame(u.base_angle, forces[0, lay.base_dofs])]
+    parts = [base_body_frame(u.base_angle, pick(forces[0], lay.base_dofs))]
     for k in range(bundle.scenario.arms.n_arms):
-        parts.append(forces[k + 1, lay.arm_dofs[k]])
+        parts.append(pick(forces[k + 1], lay.arm_dofs[k]))
     return jnp.concatenate(parts)
 
 

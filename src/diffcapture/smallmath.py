@@ -1,5 +1,5 @@
 """Products and reductions of small arrays, unrolled into element-wise operations on a GPU,
-and a placement of rows without a scatter.
+and a placement and a selection of rows without a scatter or a gather.
 
 The step multiplies 2 x 2 rotations, 3 x 14 Jacobians and 14 x 3 Jacobian transposes by
 vectors, and sums or takes minima over a few contact points. Written with `@`, `sum` or
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 UNROLL: bool | None = None
 
@@ -112,3 +113,29 @@ def place(values: jax.Array, positions, size: int) -> jax.Array:
     row = dict(zip(positions, range(len(positions))))
     zero = jnp.zeros(values.shape[1:], values.dtype)
     return jnp.stack([values[row[i]] if i in row else zero for i in range(size)])
+
+
+def pick(x: jax.Array, positions) -> jax.Array:
+    """x[positions] along the leading axis, for static integer positions of any shape:
+    (*positions.shape, *x.shape[1:]).
+
+    Indexing a traced array with a numpy array of positions is an XLA gather (with a
+    select for negative positions), which on a GPU may be a kernel of its own; the rows
+    taken as static slices are slices and one concatenation, which fuse with their
+    neighbours, and a run of consecutive positions is a single slice. No arithmetic, so
+    the result is the same bits as the gather; used on every backend. Positions must be
+    in [0, len(x)): a negative one would hide a layout error.
+    """
+    index = np.asarray(positions)
+    if index.dtype.kind not in "iu":
+        raise ValueError(f"pick: positions must be integers, got dtype {index.dtype}")
+    rows = [int(p) for p in index.ravel()]
+    size = x.shape[0]
+    if not all(0 <= p < size for p in rows):
+        raise ValueError(f"pick: positions {rows} must be in [0, {size})")
+    first = rows[0] if rows else 0
+    if rows == list(range(first, first + len(rows))):
+        taken = x[first:first + len(rows)]
+    else:
+        taken = jnp.stack([x[p] for p in rows])
+    return taken.reshape(index.shape + x.shape[1:])

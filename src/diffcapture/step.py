@@ -21,7 +21,7 @@ from diffcapture.mjx_compat import (POSITION_STAGES, euler_factorises, has_const
                                     position_stage, solve_m)
 from diffcapture.physics import Plant, scenario_plant
 from diffcapture.pytree import pytree_dataclass
-from diffcapture.smallmath import every, total
+from diffcapture.smallmath import every, pick, total
 
 # Beyond these, an environment has left physics (a 60 s capture moves metres, not km).
 DIVERGENCE_SPEED = 1.0e3  # m/s or rad/s on any coordinate
@@ -134,8 +134,8 @@ def _signals(bundle: ModelBundle, d: mjx.Data, plate_forces, gaps, delivered,
              loads) -> jax.Array:
     lay = bundle.layout
     n = bundle.scenario.arms.n_arms
-    base = d.qpos[lay.base_dofs]
-    tvel = d.qvel[lay.target_dofs]
+    base = pick(d.qpos, lay.base_dofs)
+    tvel = pick(d.qvel, lay.target_dofs)
     forces = contact_law.safe_norm(plate_forces)
     return jnp.concatenate([
         forces, gaps,
