@@ -63,6 +63,11 @@ def parse_args(argv=None):
     p.add_argument("--hlo-out", default="", help="folder for the optimised HLO of the "
                    "step and of each rollout chunk; also counts each chunk's kernels "
                    "(one more compilation per unroll)")
+    p.add_argument("--products", choices=("backend", "unrolled", "library"),
+                   default="backend", help="the small products and reductions as "
+                   "diffcapture.smallmath writes them: the backend's choice (library "
+                   "forms on a CPU, unrolled elsewhere), or one form forced, e.g. "
+                   "unrolled to count on a CPU the fusions of the step a GPU compiles")
     p.add_argument("--tag", default="", help="suffix of the result file name")
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"),
                    help="directory (file named after device and date) or a .json file")
@@ -316,7 +321,9 @@ def main(argv=None):
 
     from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
                              build_model, make_gains, step_stages)
-    from diffcapture import write_text_file
+    from diffcapture import smallmath, write_text_file
+
+    smallmath.UNROLL = {"backend": None, "unrolled": True, "library": False}[args.products]
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = apply_overrides(Scenario(), args.overrides)
@@ -347,6 +354,7 @@ def main(argv=None):
                   "config": {"dtype": args.dtype, "scenario": "default (paper controller, "
                              "penalty contact)", "batch": 1, "steps": args.steps,
                              "repeats": args.repeats, "overrides": list(args.overrides),
+                             "products": "unrolled" if smallmath.unrolled() else "library",
                              "dynamics": s.simulation.dynamics},
                   "step": step_row and {k: step_row[k] for k in (
                       "fusions", "kernels", "custom_calls", "while_loops", "us_per_step")},
