@@ -321,9 +321,10 @@ def main(argv=None):
 
     from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
                              build_model, make_gains, step_stages)
-    from diffcapture import smallmath, write_text_file
+    from diffcapture import set_product_forms, write_text_file
 
-    smallmath.UNROLL = {"backend": None, "unrolled": True, "library": False}[args.products]
+    unrolled = set_product_forms({"backend": None, "unrolled": True,
+                                  "library": False}[args.products])
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = apply_overrides(Scenario(), args.overrides)
@@ -354,7 +355,7 @@ def main(argv=None):
                   "config": {"dtype": args.dtype, "scenario": "default (paper controller, "
                              "penalty contact)", "batch": 1, "steps": args.steps,
                              "repeats": args.repeats, "overrides": list(args.overrides),
-                             "products": "unrolled" if smallmath.unrolled() else "library",
+                             "products": "unrolled" if unrolled else "library",
                              "dynamics": s.simulation.dynamics},
                   "step": step_row and {k: step_row[k] for k in (
                       "fusions", "kernels", "custom_calls", "while_loops", "us_per_step")},

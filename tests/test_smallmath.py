@@ -130,6 +130,10 @@ def test_the_choice_follows_the_backend_unless_overridden(monkeypatch):
     assert smallmath.unrolled()
     monkeypatch.setattr(smallmath, "UNROLL", False)
     assert not smallmath.unrolled()
+    # The public setter (monkeypatch restores UNROLL afterwards).
+    assert smallmath.set_product_forms(True) and smallmath.UNROLL is True
+    assert not smallmath.set_product_forms(False) and smallmath.UNROLL is False
+    assert smallmath.set_product_forms(None) and smallmath.UNROLL is None  # "gpu" above
 
 
 def test_rollout_through_the_impact_is_the_same_in_both_forms(scenario, monkeypatch):

@@ -73,7 +73,7 @@ _PUBLIC = {
     "gain_box": "search_box", "parse_box": "search_box",
     "start_params": "search_box", "flat_params": "search_box",
     "plot_search_traces": "plots.search", "entry_labels": "plots.search",
-    "step_stages": "stages", "profile_state": "stages",
+    "step_stages": "stages", "profile_state": "stages", "set_product_forms": "smallmath",
     "write_grid_outputs": "reports.sweeps", "write_applicability_outputs": "reports.sweeps",
     "write_history_csv": "reports.tuning", "write_text_file": "outputs",
     "plot_maps": "plots.maps", "plot_history": "plots.tuning",

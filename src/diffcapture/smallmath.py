@@ -36,6 +36,15 @@ def unrolled() -> bool:
     return UNROLL if UNROLL is not None else jax.default_backend() != "cpu"
 
 
+def set_product_forms(unroll: bool | None) -> bool:
+    """Sets `UNROLL` for the functions traced from now on (True: unrolled, False: library
+    forms, None: the backend's choice) and returns whether they unroll. A benchmark uses
+    it to compile on a CPU the step that a GPU compiles."""
+    global UNROLL
+    UNROLL = unroll
+    return unrolled()
+
+
 def matvec(A: jax.Array, x: jax.Array) -> jax.Array:
     """A @ x for A (..., n, k) and x (..., k), broadcast over the leading axes: (..., n).
 
