@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from diffcapture.jacobians import point_jacobian
 from diffcapture.mjcf import ModelBundle
 from diffcapture.mjx_compat import constraint_rows, mjx
-from diffcapture.smallmath import dot, matvec, place, smallest, total
+from diffcapture.smallmath import dot, matvec, pick, place, smallest, total
 
 
 def safe_norm(v: jax.Array, axis: int = -1) -> jax.Array:
@@ -213,5 +213,5 @@ def mjx_contact_plate_forces(bundle: ModelBundle, d: mjx.Data) -> jax.Array:
         in_rows = (rows[None, :] >= start[:, None]) & (rows[None, :] < (start + width)[:, None])
         row_mask = jnp.any(in_rows & mine[:, None] & (start[:, None] >= 0), axis=0)
         qfrc = (efc_J * (efc_force * row_mask)[:, None]).sum(0)
-        out.append(-qfrc[lay.target_dofs[:2]])
+        out.append(-pick(qfrc, lay.target_dofs[:2]))
     return jnp.stack(out)
