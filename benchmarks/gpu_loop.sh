@@ -7,9 +7,13 @@
 # trace) and the Table 2 grid with the 10 x 10 map. Each command runs under its own
 # limit and under what is left of WALL_S (default 560) so a slow compilation cannot take
 # the others with it.
+# With BASE_SRC set to another copy of the package's src folder (for instance
+# `git archive COMMIT src | tar -x -C DIR`, then BASE_SRC=DIR/src), the plain variant is
+# also timed with that code right after this one's, as "base", so one call compares two
+# commits on one machine; the later commands use this code.
 # Output: OUT_DIR/log.txt (each command's output, then each variant's batch-1 step time)
 # and the benchmarks' JSON files.
-# Usage: [WALL_S=560] bash benchmarks/gpu_loop.sh OUT_DIR
+# Usage: [WALL_S=560] [BASE_SRC=DIR/src] bash benchmarks/gpu_loop.sh OUT_DIR
 set -u
 here=$(dirname "$0")
 source "$here/gpu_env.sh"
@@ -20,6 +24,9 @@ tp="python3 $here/throughput.py --batches 1 --steps 1000 --repeats 3 $fused"
 # batch-1 iteration costs, docs/benchmarks.md) and the one never timed come before two
 # periods, so a call cut short still answers the question.
 run 100 "" $tp --baseline-steps 1000 --tag loop-plain --out "$out"
+if [[ -n ${BASE_SRC:-} ]]; then
+  PYTHONPATH="$BASE_SRC${PYTHONPATH:+:$PYTHONPATH}" run 100 "" $tp --tag loop-base --out "$out"
+fi
 run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
 run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
 run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
@@ -28,7 +35,7 @@ best=$(python3 - "$out" plain unroll4 graph unroll2 2>> "$log" <<'PY'
 import glob, json, sys
 out, variants = sys.argv[1], sys.argv[2:]
 us = {}
-for v in variants:
+for v in ["base"] + variants:
     for f in glob.glob(f"{out}/throughput-*-loop-{v}.json"):
         try:  # a run cut short may leave a file without its batch-1 row
             rows = json.load(open(f))["runs"][0]["forward"]
@@ -36,9 +43,10 @@ for v in variants:
         except (OSError, ValueError, LookupError, StopIteration):
             pass
 with open(f"{out}/log.txt", "a") as log:
-    for v in variants:
+    for v in variants + (["base"] if "base" in us else []):
         print(f"batch-1 step, {v}: " + (f"{us[v]:.2f} us" if v in us else "no result"),
               file=log)
+us.pop("base", None)  # another commit's code: compared, never chosen
 print(min(us, key=us.get) if us else "plain")
 PY
 )
