@@ -285,7 +285,7 @@ def base_generalized_force(gains: BasePDGains, u: ControlInputs, layout) -> jax.
     it is a plus, which is what is implemented here.
     """
     g = u.H @ base_pd_qacc(gains, u, layout) + u.bias - u.passive
-    return g[layout.base_dofs]
+    return pick(g, layout.base_dofs)
 
 
 def paper_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle) -> jax.Array:
@@ -330,7 +330,7 @@ def reaction_aware_controls(gains: Gains, u: ControlInputs, bundle: ModelBundle,
     # MuJoCo's Euler integrates joint damping (the plates' dampers) implicitly, so the
     # acceleration a step realises is (H + dt D)^-1 f; solving with that matrix makes
     # Eq. 5 hold step by step (with H alone the residual is 25x larger along x).
-    rhs = jnp.concatenate([jnp.eye(nv, dtype=u.H.dtype)[:, arm_dofs],
+    rhs = jnp.concatenate([jnp.asarray(np.eye(nv)[:, arm_dofs], u.H.dtype),
                            (base_force - bias)[:, None]], axis=1)
     plant = plant or scenario_plant(bundle)
     damping_dt = bundle.scenario.simulation.dt * plant.dof_damping
