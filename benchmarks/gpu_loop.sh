@@ -7,6 +7,10 @@
 # trace) and the Table 2 grid with the 10 x 10 map. Each command runs under its own
 # limit and under what is left of WALL_S (default 560) so a slow compilation cannot take
 # the others with it.
+# A controller period of two steps (controller.period_steps = 2, accepted by the
+# convergence study of docs/benchmarks.md) is timed after the loop variants and, if time
+# is left at the end, the gradient and the grid with it; it changes the control law, so
+# it is compared, never chosen for the commands that follow the loop variants.
 # With BASE_SRC set to another copy of the package's src folder (for instance
 # `git archive COMMIT src | tar -x -C DIR`, then BASE_SRC=DIR/src), the plain variant is
 # also timed with that code right after this one's, as "base", so one call compares two
@@ -30,12 +34,13 @@ fi
 run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
 run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
 run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
+run 100 "" $tp --period-steps 2 --tag loop-period2 --out "$out"
 # Each variant's batch-1 step in the log; the fastest (plain when none finished) in $best.
 best=$(python3 - "$out" plain unroll4 graph unroll2 2>> "$log" <<'PY'
 import glob, json, sys
 out, variants = sys.argv[1], sys.argv[2:]
 us = {}
-for v in ["base"] + variants:
+for v in ["base", "period2"] + variants:
     for f in glob.glob(f"{out}/throughput-*-loop-{v}.json"):
         try:  # a run cut short may leave a file without its batch-1 row
             rows = json.load(open(f))["runs"][0]["forward"]
@@ -43,10 +48,11 @@ for v in ["base"] + variants:
         except (OSError, ValueError, LookupError, StopIteration):
             pass
 with open(f"{out}/log.txt", "a") as log:
-    for v in variants + (["base"] if "base" in us else []):
+    for v in variants + [v for v in ("base", "period2") if v in us]:
         print(f"batch-1 step, {v}: " + (f"{us[v]:.2f} us" if v in us else "no result"),
               file=log)
 us.pop("base", None)  # another commit's code: compared, never chosen
+us.pop("period2", None)  # another control law: compared, never chosen
 print(min(us, key=us.get) if us else "plain")
 PY
 )
@@ -65,4 +71,11 @@ run 120 "$extra_flags" python3 $here/profile_step.py --stages step --steps 1000 
 gzip -rq "$out/hlo" 2>/dev/null
 run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set \
   --tag fused-loop-$best --out "$out"
+# The controller every two steps, with the loop's fastest form, while time is left.
+p2="--set controller.period_steps=2"
+run 150 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
+  --gradient forward $fused $extra_set $p2 \
+  --out "$out/tune_speed-60s-forward-fused-period2-loop-$best.json"
+run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set $p2 \
+  --tag fused-period2-loop-$best --out "$out"
 echo "## done at ${SECONDS} s" >> "$log"

@@ -52,8 +52,9 @@ def parse_args(argv=None):
     p.add_argument("--dt", type=float, default=None,
                    help="time step (s); default the scenario's (the cost of a step hardly "
                         "depends on it)")
-    p.add_argument("--period-steps", type=int, default=1,
-                   help="controller.period_steps: the controller runs every N steps")
+    p.add_argument("--period-steps", type=int, default=None,
+                   help="controller.period_steps: the controller runs every N steps "
+                        "(default the scenario's, after any --set)")
     p.add_argument("--gradient-batches", default="",
                    help="batch sizes for the gradient measurement (empty: none)")
     p.add_argument("--gradient-steps", type=int, default=200)
@@ -118,8 +119,22 @@ def timed_calls(fn, repeats: int):
     return first, statistics.median(runs), runs
 
 
+def resolve_scenario(args):
+    """The default scenario with the --set overrides, then --period-steps when given (so
+    `--set controller.period_steps=N` is honoured unless --period-steps says otherwise)."""
+    from diffcapture import Scenario, apply_overrides
+    s = apply_overrides(Scenario(), args.overrides)
+    if args.period_steps is not None:
+        s = s.replace(controller=dataclasses.replace(s.controller,
+                                                     period_steps=args.period_steps))
+    return s
+
+
 def main(argv=None):
     args = parse_args(argv)
+    # The scenario needs no JAX, so the controller period is settled before the baseline.
+    scenario = resolve_scenario(args)
+    period_steps = scenario.controller.period_steps
     # The baseline first: its workers are spawned before this process holds a device.
     baseline = None
     if args.baseline_steps:
@@ -128,7 +143,7 @@ def main(argv=None):
         print(f"baseline: numpy controller + C MuJoCo, {args.baseline_steps} steps a process",
               flush=True)
         baseline = numpy_baseline.measure_baseline(args.baseline_steps, args.baseline_procs,
-                                                   args.period_steps, args.dt)
+                                                   period_steps, args.dt)
         print(f"  one core {baseline['single_process_steps_per_s']:.0f} steps/s, "
               f"{baseline['all_cores']['processes']} processes "
               f"{baseline['all_cores']['aggregate_steps_per_s']:.0f} steps/s", flush=True)
@@ -143,15 +158,13 @@ def main(argv=None):
     import numpy as np
     with contextlib.redirect_stdout(io.StringIO()):
         from mujoco import mjx
-    from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
-                             build_model, forward_value_and_grad, initial_state,
-                             make_gains, make_template, physics_step, scenario_to_dict,
-                             simulate)
+    from diffcapture import (Rollout, TargetInitialState, build_model,
+                             forward_value_and_grad, initial_state, make_gains,
+                             make_template, physics_step, scenario_to_dict, simulate)
     from diffcapture import write_text_file
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
-    s = apply_overrides(Scenario(), args.overrides)
-    s = s.replace(controller=dataclasses.replace(s.controller, period_steps=args.period_steps))
+    s = scenario
     if args.dt:
         s = s.replace(simulation=dataclasses.replace(s.simulation, dt=args.dt))
     bundle = build_model(s)
@@ -159,12 +172,12 @@ def main(argv=None):
     host = host_description(jax, mujoco)
     config = {"dtype": args.dtype,
               "matmul_precision": args.matmul_precision if args.dtype == "float32" else "n/a",
-              "controller_period_steps": args.period_steps, "dt": dt, "steps": args.steps,
+              "controller_period_steps": period_steps, "dt": dt, "steps": args.steps,
               "repeats": args.repeats, "scenario": "default (paper controller, penalty "
               "contact, dt = %g s)" % dt, "overrides": list(args.overrides),
               "dynamics": s.simulation.dynamics}
     print(f"device {host['device_kind']} ({host['platform']}), {args.dtype}, matmul "
-          f"{config['matmul_precision']}, period {args.period_steps}", flush=True)
+          f"{config['matmul_precision']}, period {period_steps}", flush=True)
 
     # The result file is rewritten after every row, so a run stopped part-way (a time
     # limit, a lost machine) keeps the rows it finished.

@@ -1,5 +1,7 @@
 """A benchmark stopped part-way keeps the rows it finished: throughput.py rewrites its
-JSON after every row (GPU calls are time-limited, and a killed run used to lose all)."""
+JSON after every row (GPU calls are time-limited, and a killed run used to lose all).
+Also: its controller period follows the scenario's overrides unless --period-steps is
+given."""
 
 from __future__ import annotations
 
@@ -27,3 +29,15 @@ def test_rows_finished_before_a_failure_are_on_disk(tmp_path):
     assert result["host"]["device_kind"]
     # Written atomically: no temporary file is left beside it.
     assert [p.name for p in tmp_path.iterdir()] == ["throughput.json"]
+
+
+@pytest.mark.parametrize("argv, period", [
+    ([], 1),
+    (["--set", "controller.period_steps=2"], 2),
+    (["--period-steps", "3"], 3),
+    (["--set", "controller.period_steps=2", "--period-steps", "3"], 3),
+])
+def test_controller_period_from_set_or_option(argv, period):
+    # A `--set controller.period_steps=N` used to be overwritten by --period-steps' default.
+    args = throughput.parse_args(argv)
+    assert throughput.resolve_scenario(args).controller.period_steps == period
