@@ -7,10 +7,10 @@
 # trace) and the Table 2 grid with the 10 x 10 map. Each command runs under its own
 # limit and under what is left of WALL_S (default 560) so a slow compilation cannot take
 # the others with it.
-# A controller period of two steps (controller.period_steps = 2, accepted by the
-# convergence study of docs/benchmarks.md) is timed after the loop variants and, if time
-# is left at the end, the gradient and the grid with it; it changes the control law, so
-# it is compared, never chosen for the commands that follow the loop variants.
+# Controller periods of two and four steps (controller.period_steps, both accepted by the
+# convergence study of docs/benchmarks.md) are timed after the loop variants and, if time
+# is left at the end, the gradient and the grid with two; a period changes the control
+# law, so it is compared, never chosen for the commands that follow the loop variants.
 # With BASE_SRC set to another copy of the package's src folder (for instance
 # `git archive COMMIT src | tar -x -C DIR`, then BASE_SRC=DIR/src), the plain variant is
 # also timed with that code right after this one's, as "base", so one call compares two
@@ -35,12 +35,13 @@ run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
 run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
 run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
 run 100 "" $tp --period-steps 2 --tag loop-period2 --out "$out"
+run 100 "" $tp --period-steps 4 --tag loop-period4 --out "$out"
 # Each variant's batch-1 step in the log; the fastest (plain when none finished) in $best.
 best=$(python3 - "$out" plain unroll4 graph unroll2 2>> "$log" <<'PY'
 import glob, json, sys
 out, variants = sys.argv[1], sys.argv[2:]
 us = {}
-for v in ["base", "period2"] + variants:
+for v in ["base", "period2", "period4"] + variants:
     for f in glob.glob(f"{out}/throughput-*-loop-{v}.json"):
         try:  # a run cut short may leave a file without its batch-1 row
             rows = json.load(open(f))["runs"][0]["forward"]
@@ -48,11 +49,12 @@ for v in ["base", "period2"] + variants:
         except (OSError, ValueError, LookupError, StopIteration):
             pass
 with open(f"{out}/log.txt", "a") as log:
-    for v in variants + [v for v in ("base", "period2") if v in us]:
+    for v in variants + [v for v in ("base", "period2", "period4") if v in us]:
         print(f"batch-1 step, {v}: " + (f"{us[v]:.2f} us" if v in us else "no result"),
               file=log)
 us.pop("base", None)  # another commit's code: compared, never chosen
-us.pop("period2", None)  # another control law: compared, never chosen
+for v in ("period2", "period4"):  # another control law: compared, never chosen
+    us.pop(v, None)
 print(min(us, key=us.get) if us else "plain")
 PY
 )
