@@ -3,14 +3,14 @@
 # step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain, with
 # four controller periods an iteration (simulation.scan_unroll), with XLA's while loops
 # captured in the CUDA graph as well, and with two periods; then, with whichever was
-# fastest, the forward-mode gradient of the full 60 s capture, the step profile (HLO,
-# trace) and the Table 2 grid with the 10 x 10 map. Each command runs under its own
-# limit and under what is left of WALL_S (default 560) so a slow compilation cannot take
-# the others with it.
-# Controller periods of two and four steps (controller.period_steps, both accepted by the
-# convergence study of docs/benchmarks.md) are timed after the loop variants and, if time
-# is left at the end, the gradient and the grid with two; a period changes the control
-# law, so it is compared, never chosen for the commands that follow the loop variants.
+# fastest, the forward-mode gradient of the full 60 s capture, the Table 2 grid with the
+# 10 x 10 map and the step profile (HLO, trace). Each command runs under its own limit
+# and under what is left of WALL_S (default 560) so a slow compilation cannot take the
+# others with it.
+# The controller every two and every four steps (controller.period_steps, both accepted
+# by the convergence study of docs/benchmarks.md) is timed among the loop variants and,
+# if time is left at the end, the gradient and the grid every two steps; a period changes
+# the control law, so it is compared, never chosen for the commands that follow.
 # With BASE_SRC set to another copy of the package's src folder (for instance
 # `git archive COMMIT src | tar -x -C DIR`, then BASE_SRC=DIR/src), the plain variant is
 # also timed with that code right after this one's, as "base", so one call compares two
@@ -25,17 +25,17 @@ wall=${WALL_S:-560}  # seconds since the script started, for `run` (gpu_env.sh)
 fused="--set simulation.dynamics=fused"
 tp="python3 $here/throughput.py --batches 1 --steps 1000 --repeats 3 $fused"
 # The variant expected to gain most (four periods an iteration: about 12 of the 16 us a
-# batch-1 iteration costs, docs/benchmarks.md) and the one never timed come before two
-# periods, so a call cut short still answers the question.
+# batch-1 iteration costs, docs/benchmarks.md) and the controller every two steps come
+# first, so a call cut short still answers the main questions.
 run 100 "" $tp --baseline-steps 1000 --tag loop-plain --out "$out"
+run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
+run 100 "" $tp --period-steps 2 --tag loop-period2 --out "$out"
 if [[ -n ${BASE_SRC:-} ]]; then
   PYTHONPATH="$BASE_SRC${PYTHONPATH:+:$PYTHONPATH}" run 100 "" $tp --tag loop-base --out "$out"
 fi
-run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
 run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
-run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
-run 100 "" $tp --period-steps 2 --tag loop-period2 --out "$out"
 run 100 "" $tp --period-steps 4 --tag loop-period4 --out "$out"
+run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
 # Each variant's batch-1 step in the log; the fastest (plain when none finished) in $best.
 best=$(python3 - "$out" plain unroll4 graph unroll2 2>> "$log" <<'PY'
 import glob, json, sys
@@ -68,11 +68,11 @@ case $best in
 esac
 run 150 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
   --gradient forward $fused $extra_set --out "$out/tune_speed-60s-forward-fused-loop-$best.json"
+run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set \
+  --tag fused-loop-$best --out "$out"
 run 120 "$extra_flags" python3 $here/profile_step.py --stages step --steps 1000 --repeats 3 \
   --trace $fused $extra_set --hlo-out "$out/hlo" --tag fused-loop-$best --out "$out"
 gzip -rq "$out/hlo" 2>/dev/null
-run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set \
-  --tag fused-loop-$best --out "$out"
 # The controller every two steps, with the loop's fastest form, while time is left.
 p2="--set controller.period_steps=2"
 run 150 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
