@@ -258,9 +258,11 @@ class Controller:
       in the units of M_i J (kg m) leaves the regular solution unchanged to 1e-10 and caps
       the gain near singular configurations at 1 / (2 lambda).
     - `period_steps`: the controller runs every this many physics steps (zero-order hold).
-      1 by default; on the nominal capture 2 (a 4 ms hold) keeps every Section 4.1
-      quantity within 0.5 % of 1, and 5 moves the peak contact force by 2.3 %
-      (benchmarks/convergence.py --periods, docs/benchmarks.md).
+      1 by default. On the nominal capture, 2 and 4 (a 4 and an 8 ms hold) keep every
+      Section 4.1 quantity within 0.5 % and 1.2 % of 1, and give the same verdict on
+      every requirement of Table 2's 35 sets and the Table 3 layout's 30 cells; on an
+      earlier commit, 5 moved the peak contact force by 2.3 % (benchmarks/convergence.py
+      --periods, docs/benchmarks.md).
     - `delay_steps`: a command reaches the actuators this many physics steps after the
       state it was computed from. 0: the paper does not state a delay; a co-simulation's
       exchange (Adams <-> Simulink) adds one, which calibration and Monte-Carlo vary.
