@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
 # The time loop's cost on one GPU, for issue 18's batch-1 target: the fused rollout's
-# step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain, with
-# four controller periods an iteration (simulation.scan_unroll), with XLA's while loops
-# captured in the CUDA graph as well, and with two periods; then, with whichever was
-# fastest, the forward-mode gradient of the full 60 s capture, the Table 2 grid with the
-# 10 x 10 map and the step profile (HLO, trace). Each command runs under its own limit
-# and under what is left of WALL_S (default 560) so a slow compilation cannot take the
-# others with it.
+# step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain and
+# with four controller periods an iteration (simulation.scan_unroll); with the faster of
+# the two, the Table 2 grid with the 10 x 10 map and the forward-mode gradient of the
+# full 60 s capture; then XLA's while loops captured in the CUDA graph as well, and two
+# periods an iteration; with the fastest of all four, the step profile (HLO, trace).
+# Each command runs under its own limit and under what is left of WALL_S (default 560),
+# so a slow compilation cannot take the others with it.
 # The controller every two and every four steps (controller.period_steps, both accepted
 # by the convergence study of docs/benchmarks.md) is timed among the loop variants and,
-# if time is left at the end, the gradient and the grid every two steps; a period changes
-# the control law, so it is compared, never chosen for the commands that follow.
+# if time is left at the end, the grid and the gradient every two steps; a period
+# changes the control law, so it is compared, never chosen for the other commands.
 # With BASE_SRC set to another copy of the package's src folder (for instance
 # `git archive COMMIT src | tar -x -C DIR`, then BASE_SRC=DIR/src), the plain variant is
 # also timed with that code right after this one's, as "base", so one call compares two
@@ -24,24 +24,15 @@ source "$here/gpu_env.sh"
 wall=${WALL_S:-560}  # seconds since the script started, for `run` (gpu_env.sh)
 fused="--set simulation.dynamics=fused"
 tp="python3 $here/throughput.py --batches 1 --steps 1000 --repeats 3 $fused"
-# The variant expected to gain most (four periods an iteration: about 12 of the 16 us a
-# batch-1 iteration costs, docs/benchmarks.md) and the controller every two steps come
-# first, so a call cut short still answers the main questions.
-run 100 "" $tp --baseline-steps 1000 --tag loop-plain --out "$out"
-run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
-run 100 "" $tp --period-steps 2 --tag loop-period2 --out "$out"
-if [[ -n ${BASE_SRC:-} ]]; then
-  PYTHONPATH="$BASE_SRC${PYTHONPATH:+:$PYTHONPATH}" run 100 "" $tp --tag loop-base --out "$out"
-fi
-run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
-run 100 "" $tp --period-steps 4 --tag loop-period4 --out "$out"
-run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
-# Each variant's batch-1 step in the log; the fastest (plain when none finished) in $best.
-best=$(python3 - "$out" plain unroll4 graph unroll2 2>> "$log" <<'PY'
+# fastest VARIANT...: logs each variant's batch-1 step (and base's, period2's and
+# period4's where measured) and prints the fastest of VARIANT... (plain if none finished).
+fastest() {
+  python3 - "$out" "$@" 2>> "$log" <<'PY'
 import glob, json, sys
 out, variants = sys.argv[1], sys.argv[2:]
+compared = ["base", "period2", "period4"]  # another commit or control law: never chosen
 us = {}
-for v in ["base", "period2", "period4"] + variants:
+for v in compared + variants:
     for f in glob.glob(f"{out}/throughput-*-loop-{v}.json"):
         try:  # a run cut short may leave a file without its batch-1 row
             rows = json.load(open(f))["runs"][0]["forward"]
@@ -49,35 +40,51 @@ for v in ["base", "period2", "period4"] + variants:
         except (OSError, ValueError, LookupError, StopIteration):
             pass
 with open(f"{out}/log.txt", "a") as log:
-    for v in variants + [v for v in ("base", "period2", "period4") if v in us]:
+    for v in variants + [v for v in compared if v in us]:
         print(f"batch-1 step, {v}: " + (f"{us[v]:.2f} us" if v in us else "no result"),
               file=log)
-us.pop("base", None)  # another commit's code: compared, never chosen
-for v in ("period2", "period4"):  # another control law: compared, never chosen
-    us.pop(v, None)
-print(min(us, key=us.get) if us else "plain")
+chosen = {v: us[v] for v in variants if v in us}
+print(min(chosen, key=chosen.get) if chosen else "plain")
 PY
-)
-best=${best:-plain}
-echo "fastest: $best" >> "$log"
-extra_flags=""; extra_set=""
-case $best in
-  unroll2) extra_set="--set simulation.scan_unroll=2";;
-  unroll4) extra_set="--set simulation.scan_unroll=4";;
-  graph) extra_flags=$while_graph_flag;;
-esac
-run 150 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
-  --gradient forward $fused $extra_set --out "$out/tune_speed-60s-forward-fused-loop-$best.json"
+}
+# choose VARIANT: sets $best, and $extra_flags and $extra_set for the commands after it.
+choose() {
+  best=${1:-plain}
+  echo "fastest: $best" >> "$log"
+  extra_flags=""; extra_set=""
+  case $best in
+    unroll2) extra_set="--set simulation.scan_unroll=2";;
+    unroll4) extra_set="--set simulation.scan_unroll=4";;
+    graph) extra_flags=$while_graph_flag;;
+  esac
+}
+# The variant expected to gain most (four periods an iteration: about 12 of the 16 us a
+# batch-1 iteration costs, docs/benchmarks.md) and the controller every two steps come
+# first, then the grid and the gradient with the faster loop, so a call cut short still
+# answers the targets; the other variants and the profile follow.
+run 100 "" $tp --baseline-steps 1000 --tag loop-plain --out "$out"
+run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
+run 100 "" $tp --period-steps 2 --tag loop-period2 --out "$out"
+choose "$(fastest plain unroll4)"
 run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set \
   --tag fused-loop-$best --out "$out"
+run 150 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
+  --gradient forward $fused $extra_set --out "$out/tune_speed-60s-forward-fused-loop-$best.json"
+if [[ -n ${BASE_SRC:-} ]]; then
+  PYTHONPATH="$BASE_SRC${PYTHONPATH:+:$PYTHONPATH}" run 100 "" $tp --tag loop-base --out "$out"
+fi
+run 60 "$while_graph_flag" $tp --tag loop-graph --out "$out"
+run 100 "" $tp --period-steps 4 --tag loop-period4 --out "$out"
+run 150 "" $tp --set simulation.scan_unroll=2 --tag loop-unroll2 --out "$out"
+choose "$(fastest plain unroll4 graph unroll2)"
 run 120 "$extra_flags" python3 $here/profile_step.py --stages step --steps 1000 --repeats 3 \
   --trace $fused $extra_set --hlo-out "$out/hlo" --tag fused-loop-$best --out "$out"
 gzip -rq "$out/hlo" 2>/dev/null
 # The controller every two steps, with the loop's fastest form, while time is left.
 p2="--set controller.period_steps=2"
+run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set $p2 \
+  --tag fused-period2-loop-$best --out "$out"
 run 150 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
   --gradient forward $fused $extra_set $p2 \
   --out "$out/tune_speed-60s-forward-fused-period2-loop-$best.json"
-run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set $p2 \
-  --tag fused-period2-loop-$best --out "$out"
 echo "## done at ${SECONDS} s" >> "$log"
