@@ -17,7 +17,9 @@
 # commits on one machine; the later commands use this code.
 # Output: OUT_DIR/log.txt (each command's output, then each variant's batch-1 step time)
 # and the benchmarks' JSON files.
-# Usage: [WALL_S=560] [BASE_SRC=DIR/src] bash benchmarks/gpu_loop.sh OUT_DIR
+# BASELINE_STEPS (default 1000) sets the baseline's steps a process; 0 skips it, for a
+# short call.
+# Usage: [WALL_S=560] [BASE_SRC=DIR/src] [BASELINE_STEPS=N] bash benchmarks/gpu_loop.sh OUT_DIR
 set -u
 here=$(dirname "$0")
 source "$here/gpu_env.sh"
@@ -62,7 +64,7 @@ choose() {
 # batch-1 iteration costs, docs/benchmarks.md) and the controller every two steps come
 # first, then the grid and the gradient with the faster loop, so a call cut short still
 # answers the targets; the other variants and the profile follow.
-run 100 "" $tp --baseline-steps 1000 --tag loop-plain --out "$out"
+run 100 "" $tp --baseline-steps "${BASELINE_STEPS:-1000}" --tag loop-plain --out "$out"
 run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
 run 100 "" $tp --period-steps 2 --tag loop-period2 --out "$out"
 choose "$(fastest plain unroll4)"
