@@ -88,3 +88,87 @@ def test_option_check_catches_a_wrong_option():
     # A command kept in a variable is checked where it runs, with what is added there.
     text = 'f="--set a=b"\ntp="python3 $here/sweep_speed.py --map 2 2 $f"\nrun 9 $tp --tagz x\n'
     assert _commands(text)[-1] == ("sweep_speed.py", ["--map", "--set", "--tagz"])
+
+
+# Stand-ins for a GPU host: `nvidia-smi` names a card; `python3` runs the script's own
+# inline Python for real and, for a benchmark, logs its arguments and (for throughput.py)
+# writes a result file whose batch-1 step time is read from STUB_US_<variant>.
+_STUB_SMI = "#!/bin/sh\necho Stub GPU\n"
+_STUB_PYTHON = """#!/bin/bash
+if [[ $1 == "-" ]]; then exec "$REAL_PYTHON" "$@"; fi
+echo "BENCH $* PYTHONPATH=${PYTHONPATH:-} XLA_FLAGS=${XLA_FLAGS:-}"
+tag=""; out=""; prev=""
+for a in "$@"; do
+  [[ $prev == --tag ]] && tag=$a
+  [[ $prev == --out ]] && out=$a
+  prev=$a
+done
+if [[ $1 == *throughput.py ]]; then
+  var=US_${tag#loop-}
+  us=${!var:-}
+  [[ -n $us ]] && echo "{\\"runs\\": [{\\"forward\\": [{\\"batch\\": 1, \\"step_latency_ms\\": $(
+    "$REAL_PYTHON" -c "print($us / 1000)")}]}]}" > "$out/throughput-stub-$tag.json"
+fi
+exit 0
+"""
+
+
+def _run_loop(tmp_path, step_us: dict[str, float], **env) -> tuple[list[str], str]:
+    """gpu_loop.sh with the stand-ins; (the benchmark lines of its log, the log)."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    for name, text in (("nvidia-smi", _STUB_SMI), ("python3", _STUB_PYTHON)):
+        (bin_dir / name).write_text(text)
+        (bin_dir / name).chmod(0o755)
+    out = tmp_path / "out"
+    run_env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "REAL_PYTHON": sys.executable,
+               "WALL_S": "560", **{f"US_{k}": str(v) for k, v in step_us.items()}, **env}
+    run = subprocess.run(["bash", str(ROOT / "benchmarks" / "gpu_loop.sh"), str(out)],
+                         env=run_env, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    log = (out / "log.txt").read_text()
+    return [line for line in log.splitlines() if line.startswith("BENCH ")], log
+
+
+def test_loop_chooses_the_fastest_loop_form_never_a_period_or_the_base(tmp_path):
+    # The controller every four steps and the other commit's code are fastest here, but
+    # they are another control law and another commit: compared, never chosen.
+    us = {"plain": 120, "unroll4": 105, "period2": 101, "base": 90, "graph": 110,
+          "period4": 80, "unroll2": 112}
+    bench, log = _run_loop(tmp_path, us, BASE_SRC="/elsewhere/src")
+    assert "batch-1 step, period4: 80.00 us" in log and "batch-1 step, base: 90.00 us" in log
+    # First choice among plain and unroll4, for the grid and the gradient; the second,
+    # among all four loop forms, for the profile.
+    assert log.count("fastest: unroll4") == 2
+    names = [line.split()[1].rsplit("/", 1)[-1] for line in bench]
+    assert names[:3] == ["throughput.py"] * 3
+    assert names[3:5] == ["sweep_speed.py", "tune_speed.py"]
+    assert names[-3:] == ["profile_step.py", "sweep_speed.py", "tune_speed.py"]
+    later = [line for line in bench if not line.split()[1].endswith("throughput.py")]
+    assert all("simulation.scan_unroll=4" in line and "WHILE" not in line for line in later)
+    assert sum("controller.period_steps=2" in line for line in later) == 2
+    # Only the base run sees the other source first on its path.
+    base = [line for line in bench if "--tag loop-base" in line]
+    assert len(base) == 1 and "PYTHONPATH=/elsewhere/src" in base[0]
+    assert not any("/elsewhere/src" in line for line in bench if line not in base)
+
+
+def test_loop_falls_back_to_plain_and_skips_the_base_without_one(tmp_path):
+    # No throughput run leaves a batch-1 row: every later command uses the plain loop.
+    bench, log = _run_loop(tmp_path, {}, BASELINE_STEPS="0")
+    assert log.count("fastest: plain") == 2
+    assert "batch-1 step, plain: no result" in log
+    assert not any("--tag loop-base" in line for line in bench)
+    assert "--baseline-steps 0" in bench[0]
+    assert not any("scan_unroll" in line or "WHILE" in line
+                   for line in bench if not line.split()[1].endswith("throughput.py"))
+    # The graph variant does run with XLA's while loops in the CUDA graph.
+    assert any("--tag loop-graph" in line and "WHILE,CONDITIONAL" in line for line in bench)
+
+
+def test_loop_chooses_the_graph_for_the_profile_when_it_is_fastest(tmp_path):
+    us = {"plain": 120, "unroll4": 105, "graph": 95, "unroll2": 112}
+    bench, log = _run_loop(tmp_path, us)
+    assert log.count("fastest: unroll4") == 1 and log.count("fastest: graph") == 1
+    profile, = [line for line in bench if "profile_step.py" in line]
+    assert "WHILE,CONDITIONAL" in profile and "scan_unroll" not in profile
