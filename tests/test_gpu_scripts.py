@@ -92,7 +92,7 @@ def test_option_check_catches_a_wrong_option():
 
 # Stand-ins for a GPU host: `nvidia-smi` names a card; `python3` runs the script's own
 # inline Python for real and, for a benchmark, logs its arguments and (for throughput.py)
-# writes a result file whose batch-1 step time is read from STUB_US_<variant>.
+# writes a result file whose batch-1 step time (us) is read from US_<variant>.
 _STUB_SMI = "#!/bin/sh\necho Stub GPU\n"
 _STUB_PYTHON = """#!/bin/bash
 if [[ $1 == "-" ]]; then exec "$REAL_PYTHON" "$@"; fi
