@@ -149,8 +149,8 @@ def _subtree_com(tree: PlanarTree, m: mjx.Model, com, com_z):
     out = []
     for b in range(tree.nbody):
         light = sm[b] < _MINVAL
-        denom = jnp.maximum(sm[b], _MINVAL)
-        out.append(tuple(jnp.where(light, own, s / denom) for own, s in
+        inv_mass = 1 / jnp.maximum(sm[b], _MINVAL)  # one division, three products
+        out.append(tuple(jnp.where(light, own, s * inv_mass) for own, s in
                          ((com[b][0], sx[b]), (com[b][1], sy[b]), (com_z[b], sz[b]))))
     return out
 
@@ -340,7 +340,10 @@ def _ldl_solve(A: dict, b: list, n: int):
     (structural zeros absent). LDL' in reverse index order: for a kinematic tree, whose
     dofs have larger indices than their ancestors', that creates no fill-in."""
     order = list(range(n - 1, -1, -1))  # position k holds dof order[k]
-    L, D = {}, [None] * n
+    # One division a pivot: its reciprocal scales the pivot's column of L and its entry
+    # of y. A division is an expensive operation that XLA does not copy into each of its
+    # users, so one per entry of L kept a kernel (a fusion) per entry.
+    L, D, inv_D = {}, [None] * n, [None] * n
 
     def a(i, j):
         return A.get((max(i, j), min(i, j)))
@@ -352,6 +355,7 @@ def _ldl_solve(A: dict, b: list, n: int):
             if ljk is not None:
                 dj = dj - ljk * ljk * D[kk]
         D[kj] = dj
+        inv_D[kj] = 1 / dj
         for ki in range(kj + 1, n):
             i = order[ki]
             s = a(i, j)
@@ -361,7 +365,7 @@ def _ldl_solve(A: dict, b: list, n: int):
                     term = lik * ljk * D[kk]
                     s = -term if s is None else s - term
             if s is not None:
-                L[i, j] = s / dj
+                L[i, j] = s * inv_D[kj]
     y = [None] * n
     for ki, i in enumerate(order):
         v = b[i]
@@ -373,7 +377,7 @@ def _ldl_solve(A: dict, b: list, n: int):
     x = [None] * n
     for ki in range(n - 1, -1, -1):
         i = order[ki]
-        v = y[ki] / D[ki]
+        v = y[ki] * inv_D[ki]
         for kk in range(ki + 1, n):
             lki = L.get((order[kk], i))
             if lki is not None:
