@@ -341,8 +341,9 @@ def _ldl_solve(A: dict, b: list, n: int):
     dofs have larger indices than their ancestors', that creates no fill-in."""
     order = list(range(n - 1, -1, -1))  # position k holds dof order[k]
     # One division a pivot: its reciprocal scales the pivot's column of L and its entry
-    # of y. A division is an expensive operation that XLA does not copy into each of its
-    # users, so one per entry of L kept a kernel (a fusion) per entry.
+    # of y. XLA counts a division as expensive and does not copy it into each of its
+    # users, so a division per entry of L ended a fusion per entry (CPU compiles: 54
+    # division-rooted fusions in a rollout chunk, 15 after; docs/benchmarks.md).
     L, D, inv_D = {}, [None] * n, [None] * n
 
     def a(i, j):
