@@ -294,8 +294,7 @@ def data_at(tree: PlanarTree, m: mjx.Model, template: mjx.Data, qpos: jax.Array,
     dense = jnp.stack([jnp.stack([M.get((max(i, j), min(i, j)), zero)
                                   for j in range(tree.nv)]) for i in range(tree.nv)])
     d = template.replace(
-        qpos=qpos, qvel=qvel,
-        xpos=xyz(kin.pos, kin.z),
+        qpos=qpos, qvel=qvel, xpos=xyz(kin.pos, kin.z),
         xquat=jnp.stack([jnp.stack([q[0], zero, zero, q[1]]) for q in kin.quat]),
         xmat=jnp.stack([_mat(q, zero, one) for q in kin.quat]),
         xipos=xyz(kin.com, [kin.z[b] + body_ipos_z[b] for b in range(tree.nbody)]),
@@ -338,12 +337,9 @@ def actuator_force(tree: PlanarTree, m: mjx.Model, d: mjx.Data, ctrl: jax.Array)
 def _ldl_solve(A: dict, b: list, n: int):
     """x with A x = b for symmetric positive definite A given as {(i, j): a_ij, i >= j}
     (structural zeros absent). LDL' in reverse index order: for a kinematic tree, whose
-    dofs have larger indices than their ancestors', that creates no fill-in."""
+    dofs have larger indices than their ancestors', that creates no fill-in. One division a
+    pivot: XLA keeps a division out of its users, and one an entry ended a fusion each."""
     order = list(range(n - 1, -1, -1))  # position k holds dof order[k]
-    # One division a pivot: its reciprocal scales the pivot's column of L and its entry
-    # of y. XLA counts a division as expensive and does not copy it into each of its
-    # users, so a division per entry of L ended a fusion per entry (CPU compiles: 54
-    # division-rooted fusions in a rollout chunk, 15 after; docs/benchmarks.md).
     L, D, inv_D = {}, [None] * n, [None] * n
 
     def a(i, j):
@@ -355,8 +351,7 @@ def _ldl_solve(A: dict, b: list, n: int):
             ljk = L.get((j, order[kk]))
             if ljk is not None:
                 dj = dj - ljk * ljk * D[kk]
-        D[kj] = dj
-        inv_D[kj] = 1 / dj
+        D[kj], inv_D[kj] = dj, 1 / dj
         for ki in range(kj + 1, n):
             i = order[ki]
             s = a(i, j)
