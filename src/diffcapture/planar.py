@@ -338,7 +338,7 @@ def _ldl_solve(A: dict, b: list, n: int):
     """x with A x = b for symmetric positive definite A given as {(i, j): a_ij, i >= j}
     (structural zeros absent). LDL' in reverse index order: for a kinematic tree, whose
     dofs have larger indices than their ancestors', that creates no fill-in. One division a
-    pivot: XLA keeps a division out of its users, and one an entry ended a fusion each."""
+    pivot: XLA copies no division into its users, so one per entry ended a fusion each."""
     order = list(range(n - 1, -1, -1))  # position k holds dof order[k]
     L, D, inv_D = {}, [None] * n, [None] * n
 
