@@ -8,9 +8,11 @@
 # Each command runs under its own limit and under what is left of WALL_S (default 560),
 # so a slow compilation cannot take the others with it.
 # The controller every two and every four steps (controller.period_steps, both accepted
-# by the convergence study of docs/benchmarks.md) is timed among the loop variants and,
-# if time is left at the end, the grid and the gradient every two steps; a period
-# changes the control law, so it is compared, never chosen for the other commands.
+# by the convergence study of docs/benchmarks.md) is timed among the loop variants
+# (every two steps with four periods an iteration, so that it is compared with unroll4,
+# the loop form expected to win) and, if time is left at the end, the grid and the
+# gradient every two steps; a period changes the control law, so it is compared, never
+# chosen for the other commands.
 # With BASE_SRC set to another copy of the package's src folder (for instance
 # `git archive COMMIT src | tar -x -C DIR`, then BASE_SRC=DIR/src), the plain variant is
 # also timed with that code right after this one's, as "base", so one call compares two
@@ -66,7 +68,7 @@ choose() {
 # answers the targets; the other variants and the profile follow.
 run 100 "" $tp --baseline-steps "${BASELINE_STEPS:-1000}" --tag loop-plain --out "$out"
 run 120 "" $tp --set simulation.scan_unroll=4 --tag loop-unroll4 --out "$out"
-run 100 "" $tp --period-steps 2 --tag loop-period2 --out "$out"
+run 120 "" $tp --period-steps 2 --set simulation.scan_unroll=4 --tag loop-period2 --out "$out"
 choose "$(fastest plain unroll4)"
 run 80 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_set \
   --tag fused-loop-$best --out "$out"

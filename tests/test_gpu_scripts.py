@@ -147,6 +147,9 @@ def test_loop_chooses_the_fastest_loop_form_never_a_period_or_the_base(tmp_path)
     later = [line for line in bench if not line.split()[1].endswith("throughput.py")]
     assert all("simulation.scan_unroll=4" in line and "WHILE" not in line for line in later)
     assert sum("controller.period_steps=2" in line for line in later) == 2
+    # The controller every two steps is timed with four periods an iteration, as unroll4.
+    period2, = [line for line in bench if "--tag loop-period2" in line]
+    assert "--period-steps 2" in period2 and "simulation.scan_unroll=4" in period2
     # Only the base run sees the other source first on its path.
     base = [line for line in bench if "--tag loop-base" in line]
     assert len(base) == 1 and "PYTHONPATH=/elsewhere/src" in base[0]
