@@ -3,8 +3,9 @@
 # step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain and
 # with four controller periods an iteration (simulation.scan_unroll); with the faster of
 # the two, the Table 2 grid with the 10 x 10 map and the forward-mode gradient of the
-# full 60 s capture; then eight periods an iteration, XLA's while loops captured in the
-# CUDA graph as well, and two periods an iteration; with the fastest of all five, the
+# full 60 s capture (its primal shared, then once per tangent); then eight periods an
+# iteration, XLA's while loops captured in the CUDA graph as well, and two periods an
+# iteration; with the fastest of all five, the
 # step profile (HLO, trace). An unrolled iteration compiles for about as many times
 # longer as it runs periods (2.8 times for four on the 2-core CPU), so the grid and the
 # gradient get limits that fit an unroll of four.
@@ -78,6 +79,11 @@ run 120 "$extra_flags" python3 $here/sweep_speed.py --map 10 10 $fused $extra_se
   --tag fused-loop-$best --out "$out"
 run 240 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
   --gradient forward $fused $extra_set --out "$out/tune_speed-60s-forward-fused-loop-$best.json"
+# The same gradient with the undifferentiated rollout beside each tangent
+# (TuneOptions.forward_primal): 51 kernels a loop iteration against 80 on an H200 target.
+run 240 "$extra_flags" python3 $here/tune_speed.py --duration 60 --float32 --repeats 1 \
+  --gradient forward --forward-primal per_direction $fused $extra_set \
+  --out "$out/tune_speed-60s-forward-per-direction-fused-loop-$best.json"
 run 120 "" $tp --period-steps 2 --set simulation.scan_unroll=4 --tag loop-period2 --out "$out"
 run 150 "" $tp --set simulation.scan_unroll=8 --tag loop-unroll8 --out "$out"
 if [[ -n ${BASE_SRC:-} ]]; then

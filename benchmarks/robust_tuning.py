@@ -118,6 +118,9 @@ def _args(argv=None):
                          "estimated from PAIRS antithetic pairs of evaluations, instead of "
                          "the autodiff gradient")
     ap.add_argument("--differentiated-s", type=float, default=None)
+    ap.add_argument("--forward-primal", default="shared", choices=("shared", "per_direction"),
+                    help="the gradient's undifferentiated rollout once or once per tuned "
+                    "gain (TuneOptions.forward_primal)")
     ap.add_argument("--chunk-steps", type=int, default=None,
                     help="steps per checkpointed chunk of the gradient's rollout (the "
                          "granularity of --differentiated-s; default: the scenario's)")
@@ -411,7 +414,8 @@ def main(argv=None) -> dict:
         per_arm, pd = SEARCH_SPACES[space_name]
         space = search_space(space_name, scenario.arms.n_arms)
         options = TuneOptions(learning_rate=args.lr, duration=args.duration,
-                              gradient="forward", per_arm=per_arm, tune_base_pd=pd,
+                              gradient="forward", forward_primal=args.forward_primal,
+                              per_arm=per_arm, tune_base_pd=pd,
                               iterations=1000, schedule="constant",  # the budget stops it
                               chunk_steps=args.chunk_steps)
         ev = PopulationEvaluator(scenario, space, options, ics, alpha=args.alpha,

@@ -40,6 +40,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-checkpoint", action="store_true")
     p.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",
                    help="autodiff mode of the tuner's gradient")
+    p.add_argument("--forward-primal", choices=("shared", "per_direction"), default="shared",
+                   help="forward mode: the undifferentiated rollout once or once per tuned "
+                   "gain (TuneOptions.forward_primal)")
     p.add_argument("--float32", action="store_true", help="float32 instead of float64")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--set", action="append", default=[], dest="overrides",
@@ -63,7 +66,7 @@ def main(argv=None) -> int:
     dtype = jnp.float32 if args.float32 else jnp.float64
     options = TuneOptions(iterations=1, duration=args.duration, chunk_steps=args.chunk_steps,
                           tune_base_pd=args.tune_base_pd, checkpoint=not args.no_checkpoint,
-                          gradient=args.gradient)
+                          gradient=args.gradient, forward_primal=args.forward_primal)
     bundle = build_model(s)
     tuner = Tuner(bundle, options, dtype=dtype)
     space: GainSpace = tuner.space
@@ -118,7 +121,8 @@ def main(argv=None) -> int:
         "period_steps": s.controller.period_steps,
         "chunk_steps": args.chunk_steps or s.simulation.chunk_steps, "n_steps": n_steps,
         "checkpoint": not args.no_checkpoint, "tuned_parameters": list(space.names),
-        "gradient_mode": args.gradient, "dynamics": s.simulation.dynamics,
+        "gradient_mode": args.gradient, "forward_primal": args.forward_primal,
+        "dynamics": s.simulation.dynamics,
         "compile_forward_s": compile_forward, "compile_grad_s": compile_grad,
         "forward_s": statistics.median(t_forward), "grad_s": grad_s,
         "forward_runs_s": t_forward, "grad_runs_s": t_grad,

@@ -141,9 +141,12 @@ def test_loop_chooses_the_fastest_loop_form_never_a_period_or_the_base(tmp_path)
     # among all five loop forms, for the profile.
     assert log.count("fastest: unroll4") == 2
     names = [line.split()[1].rsplit("/", 1)[-1] for line in bench]
-    # plain and unroll4 first, then the grid and the gradient, before any other variant
-    assert names[:4] == ["throughput.py", "throughput.py", "sweep_speed.py", "tune_speed.py"]
-    assert names[4:10] == ["throughput.py"] * 6
+    # plain and unroll4 first, then the grid and the gradient (both forms), before any
+    # other variant
+    assert names[:5] == ["throughput.py", "throughput.py", "sweep_speed.py", "tune_speed.py",
+                         "tune_speed.py"]
+    assert "--forward-primal per_direction" in bench[4]
+    assert names[5:11] == ["throughput.py"] * 6
     assert names[-3:] == ["profile_step.py", "sweep_speed.py", "tune_speed.py"]
     later = [line for line in bench if not line.split()[1].endswith("throughput.py")]
     assert all("simulation.scan_unroll=4" in line and "WHILE" not in line for line in later)

@@ -29,11 +29,11 @@ from diffcapture.conditions import TargetInitialState
 from diffcapture.conditions import ic_grid, ic_samples
 from diffcapture.gains_io import gains_toml_text, load_gains, tables_from_gains
 from diffcapture.grids import table2_gains
-from diffcapture.objective import GainSpace
+from diffcapture.objective import GainSpace, forward_value_and_grad
 from diffcapture.plots.tuning import plot_history
 from diffcapture.reports.tuning import write_history_csv
 from diffcapture.tune import Tuner, parse_start, perturbed_starts
-from diffcapture.tune_options import TuneOptions
+from diffcapture.tune_options import FORWARD_PRIMALS, TuneOptions
 
 # 0.25 s: contact begins at about 0.04 s, so the horizon holds the impact and its first
 # rebound, in checkpointed chunks of 50 steps (the last one partly masked).
@@ -136,6 +136,47 @@ def test_forward_mode_gradient_equals_reverse_mode(bundle, tuner, start, nominal
     np.testing.assert_allclose(forward.space.flatten(m["grads"]),
                                tuner.space.flatten(at_start["grads"]),
                                rtol=SEPARATE_PROGRAMS_RTOL, atol=0)
+
+
+@pytest.mark.slow  # a third compile of the tuner's step; the same property is checked
+# fast on an analytic objective below (test_forward_primal_modes_give_value_and_grad).
+def test_forward_mode_with_the_primal_per_direction_equals_reverse_mode(
+        bundle, tuner, start, nominal_ic, at_start):
+    forward = Tuner(bundle, dataclasses.replace(OPTIONS, gradient="forward",
+                                                forward_primal="per_direction"))
+    m = forward.evaluate(stack_gains([start, start]), nominal_ic)
+    np.testing.assert_allclose(m["loss"], at_start["loss"], rtol=SEPARATE_PROGRAMS_RTOL)
+    np.testing.assert_allclose(forward.space.flatten(m["grads"]),
+                               tuner.space.flatten(at_start["grads"]),
+                               rtol=SEPARATE_PROGRAMS_RTOL, atol=0)
+
+
+@pytest.mark.parametrize("primal", FORWARD_PRIMALS)
+def test_forward_primal_modes_give_value_and_grad(primal):
+    # A smooth objective of a two-leaf PyTree with an aux PyTree, in float64: forward mode
+    # along each basis direction must give jax.value_and_grad's value, aux and gradient,
+    # whichever side of the directions' batch the primal is computed on. Both are the
+    # same few float64 operations in another order: 1e-14 relative is tens of eps.
+    def objective(p, scale):
+        loss = scale * jnp.sum(jnp.sin(p["a"]) * p["b"][0]) + jnp.exp(p["b"]).sum()
+        return loss, {"half": 0.5 * loss, "a_sq": p["a"] ** 2}
+
+    params = {"a": jnp.array([0.3, -1.2, 2.0], jnp.float64), "b": jnp.array([0.7, 0.1])}
+    (want, want_aux), want_grad = jax.value_and_grad(objective, has_aux=True)(params, 2.5)
+    (got, got_aux), got_grad = jax.jit(forward_value_and_grad(objective, primal))(params, 2.5)
+    np.testing.assert_allclose(got, want, rtol=1e-14)
+    for k in want_aux:
+        np.testing.assert_allclose(got_aux[k], want_aux[k], rtol=1e-14)
+        assert np.shape(got_aux[k]) == np.shape(want_aux[k])
+    for k in want_grad:
+        np.testing.assert_allclose(got_grad[k], want_grad[k], rtol=1e-14, atol=1e-14)
+
+
+def test_forward_primal_option_is_checked():
+    with pytest.raises(ScenarioError, match=r"forward_primal.*shared or per_direction"):
+        TuneOptions(forward_primal="twice")
+    with pytest.raises(ValueError, match="primal"):
+        forward_value_and_grad(lambda p: (p.sum(), ()), "twice")
 
 
 @pytest.fixture(scope="module")

@@ -61,7 +61,7 @@ from diffcapture.rollout import chunk_runner, simulate
 from diffcapture.scenario import Scenario
 from diffcapture.signals import SIGNAL_INDEX
 from diffcapture.errors import ScenarioError
-from diffcapture.tune_options import TuneOptions
+from diffcapture.tune_options import FORWARD_PRIMALS, TuneOptions
 
 # Signals whose accumulated excess stands in for the hold requirement (conditions 1, 4).
 _HOLD_SIGNALS = np.array([SIGNAL_INDEX["contact_force_arm1"], SIGNAL_INDEX["contact_force_arm2"],
@@ -278,38 +278,56 @@ def _select(mask: jax.Array, new, old):
     return jax.tree_util.tree_map(pick, new, old)
 
 
-def forward_value_and_grad(objective: Callable) -> Callable:
+def forward_value_and_grad(objective: Callable, primal: str = "shared") -> Callable:
     """Like jax.value_and_grad(objective, has_aux=True), by forward mode: a JVP along each
-    basis direction of the flattened parameters, vmapped. The primal does not depend on
-    the batched tangent, so it is computed once; only the tangents carry the batch axis.
+    basis direction of the flattened parameters, vmapped.
+
+    `primal` says where the primal (undifferentiated) computation runs:
+    - "shared": once, outside the directions' batch (the primal does not depend on the
+      batched tangent); the least arithmetic.
+    - "per_direction": once per direction, inside the batch, so every primal operation
+      has the shape of its tangent and the compiler can put the two in one kernel. On a
+      GPU at small batch, where each kernel is a launch of a few microseconds whatever
+      its size, this launches fewer kernels a step (docs/benchmarks.md) for n times the
+      primal's arithmetic. The directions' primals are the same computation on the same
+      inputs, so the first direction's value and aux are returned.
     """
+    if primal not in FORWARD_PRIMALS:
+        raise ValueError(f"primal: {primal!r} is not one of {FORWARD_PRIMALS}")
+
     def value_and_grad(params, *args):
         flat, unravel = jax.flatten_util.ravel_pytree(params)
 
-        def along(direction):
+        def along(x, direction):
             (loss, aux), (dloss, _) = jax.jvp(lambda x: objective(unravel(x), *args),
-                                              (flat,), (direction,))
+                                              (x,), (direction,))
             return loss, aux, dloss
 
         basis = jnp.eye(flat.size, dtype=flat.dtype)
-        loss, aux, dloss = jax.vmap(along, out_axes=(None, None, 0))(basis)
+        if primal == "shared":
+            loss, aux, dloss = jax.vmap(along, in_axes=(None, 0),
+                                        out_axes=(None, None, 0))(flat, basis)
+        else:
+            loss, aux, dloss = jax.vmap(along)(jnp.broadcast_to(flat, basis.shape), basis)
+            loss, aux = jax.tree_util.tree_map(lambda a: a[0], (loss, aux))
         return (loss, aux), unravel(dloss)
 
     return value_and_grad
 
 
 def make_step(objective: Callable, optimizer: optax.GradientTransformation,
-              gradient: str = "reverse") -> Callable:
+              gradient: str = "reverse", forward_primal: str = "shared") -> Callable:
     """step(params, opt_state, fixed, ics, active) -> (params, opt_state, metrics).
 
     Every leaf of params / opt_state / fixed leads with the start axis (S,); ics is shared
     by all starts. metrics describe the params passed in (before the update): loss,
     grad_norm, grads, finite and the objective's aux. A start is updated only when it is
     `active` and its loss and gradient are finite and its rollout did not diverge, so a
-    failing start can never disturb the others. Not jitted: wrap it in jax.jit.
+    failing start can never disturb the others. `forward_primal` is
+    `forward_value_and_grad`'s `primal`, for forward mode. Not jitted: wrap it in jax.jit.
     """
     if gradient == "forward":
-        one = forward_value_and_grad(objective)
+        one = forward_value_and_grad(objective, forward_primal)
     else:
         one = jax.value_and_grad(objective, has_aux=True)
     value_and_grad = jax.vmap(one, in_axes=(0, 0, None))

@@ -138,7 +138,8 @@ class Tuner:
         self.objective = make_objective(bundle, self.space, options, alpha=alpha,
                                         differentiated_s=differentiated_s)
         self.optimizer = make_optimizer(options)
-        self._step = jax.jit(make_step(self.objective, self.optimizer, options.gradient))
+        self._step = jax.jit(make_step(self.objective, self.optimizer, options.gradient,
+                                       options.forward_primal))
         self._compiled = {}
         self.compile_s = 0.0
 

@@ -11,6 +11,7 @@ from diffcapture.scenario import require
 
 SCHEDULES = ("constant", "cosine", "exponential")
 GRADIENT_MODES = ("reverse", "forward")
+FORWARD_PRIMALS = ("shared", "per_direction")
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,11 @@ class TuneOptions:
       at all and, with 6-10 gains on a GPU that is latency-bound at batch 1, costs a
       small multiple of one forward rollout; reverse mode's cost does not grow with the
       number of gains.
+    - `forward_primal`: in forward mode, "shared" computes the undifferentiated rollout
+      once beside the tangents (the least arithmetic: the CPU, large batches);
+      "per_direction" computes it once per tangent, in the tangents' batch, so that the
+      compiler fuses each operation with its tangent: fewer kernels a step where a GPU
+      is latency-bound (`objective.forward_value_and_grad`, docs/benchmarks.md).
     """
 
     iterations: int = 40
@@ -55,6 +61,7 @@ class TuneOptions:
     chunk_steps: int | None = None
     checkpoint: bool = True
     gradient: str = "reverse"
+    forward_primal: str = "shared"
 
     def __post_init__(self):
         require(isinstance(self.iterations, int) and self.iterations >= 1, "iterations",
@@ -77,6 +84,8 @@ class TuneOptions:
                      "chunk_steps", "an integer >= 1", self.chunk_steps)
         require(self.gradient in GRADIENT_MODES, "gradient", " or ".join(GRADIENT_MODES),
                  self.gradient)
+        require(self.forward_primal in FORWARD_PRIMALS, "forward_primal",
+                 " or ".join(FORWARD_PRIMALS), self.forward_primal)
 
 
 # The smoothing's allowed range, one rule for `parse_smoothing` and

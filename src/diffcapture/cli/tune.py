@@ -12,7 +12,8 @@ from diffcapture.cli.common import (GRID_BEST, add_safety_arguments, add_scenari
 TUNE_FILES = ("history.csv", "best.toml", "summary.json", "J_vs_iteration.png")
 from diffcapture.errors import ScenarioError
 from diffcapture.scenario import require
-from diffcapture.tune_options import GRADIENT_MODES, SCHEDULES, TuneOptions
+from diffcapture.tune_options import (FORWARD_PRIMALS, GRADIENT_MODES, SCHEDULES,
+                                      TuneOptions)
 
 # The measured figure the "compiling" line quotes (docs/results/tune-nominal-cpu/
 # summary.json, compile_s): forward mode, 60 s capture, float32.
@@ -102,6 +103,12 @@ def register(subparsers) -> None:
                    help="reverse-mode (checkpointed) or forward-mode autodiff; exact "
                         "either way, forward is faster on a GPU for these few gains "
                         f"(default {TuneOptions.gradient})")
+    p.add_argument("--forward-primal", choices=FORWARD_PRIMALS,
+                   default=TuneOptions.forward_primal,
+                   help="forward mode only: the undifferentiated rollout once (shared) or "
+                        "once per tuned gain beside its tangent (per_direction: fewer "
+                        "kernels a step on a GPU at small batch, more arithmetic) "
+                        f"(default {TuneOptions.forward_primal})")
     p.add_argument("--grid-best", metavar="FILE", default=None,
                    help="the grid's best.toml (default runs/grid/best.toml if it exists): "
                         "its J under the same objective is drawn as a line on the plot and "
@@ -161,7 +168,8 @@ def run(args) -> int:
         final_lr_fraction=args.final_lr_fraction, clip_norm=args.clip, per_arm=args.per_arm,
         tune_base_pd=args.tune_base_pd, penalty_weight=args.penalty_weight,
         penalty_margin=args.penalty_margin, hold_weight=args.hold_weight,
-        duration=args.duration, chunk_steps=args.chunk_steps, gradient=args.gradient)
+        duration=args.duration, chunk_steps=args.chunk_steps, gradient=args.gradient,
+        forward_primal=args.forward_primal)
     space = GainSpace(scenario.arms.n_arms, options.per_arm, options.tune_base_pd)
     grid_best_path = GRID_BEST
     texts = args.start or ([str(grid_best_path)] if grid_best_path.exists() else ["default"])
