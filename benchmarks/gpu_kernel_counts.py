@@ -53,6 +53,10 @@ def parse_args(argv=None):
     p.add_argument("--unroll", default="1", help="comma-separated scan unrolls of the "
                    "rollout chunk at batch 1 to count (empty for none)")
     p.add_argument("--chunk-steps", type=int, default=200, help="rollout chunk length")
+    p.add_argument("--forward-gradient", default="", metavar="PRIMAL,...",
+                   help="also the tuner's forward-mode gradient step over one chunk at "
+                   "batch 1, for each TuneOptions.forward_primal given (shared, "
+                   "per_direction; empty for none)")
     p.add_argument("--set", action="append", default=[], dest="overrides",
                    metavar="SECTION.KEY=VALUE",
                    help="scenario override, e.g. simulation.dynamics=fused (repeatable)")
@@ -74,6 +78,10 @@ def parse_args(argv=None):
         p.error(f"--unroll: {args.unroll!r} is not a comma-separated list of integers")
     if any(u < 1 for u in args.unrolls):
         p.error(f"--unroll: {args.unroll!r} has an unroll below 1")
+    args.primals = [m for m in args.forward_gradient.split(",") if m]
+    for m in args.primals:
+        if m not in ("shared", "per_direction"):
+            p.error(f"--forward-gradient: {m!r} is not shared or per_direction")
     return args
 
 
@@ -110,9 +118,9 @@ def main(argv=None):
     from jax.experimental import topologies
 
     import profile_step
-    from diffcapture import (Rollout, Scenario, TargetInitialState, apply_overrides,
-                             build_model, make_gains, set_product_forms, step_stages,
-                             write_text_file)
+    from diffcapture import (Rollout, Scenario, TargetInitialState, TuneOptions, Tuner,
+                             apply_overrides, build_model, make_gains, set_product_forms,
+                             stack_gains, step_stages, write_text_file)
 
     # A GPU gets smallmath's unrolled products; the host backend here would pick the
     # library forms.
@@ -188,6 +196,20 @@ def main(argv=None):
         compile_and_count(f"chunk_unroll{unroll}_batch1",
                           roll.lower_chunk(gains, ics, sharding=on_gpu),
                           unroll=unroll, chunk_steps=args.chunk_steps)
+    for primal in args.primals:
+        # One tuning iteration's program (the objective's rollout and its JVPs along
+        # every tuned gain, then Adam) over one chunk: its loop body is what each step
+        # of the 60 s gradient launches.
+        options = TuneOptions(iterations=1, duration=args.chunk_steps * s.simulation.dt,
+                              chunk_steps=args.chunk_steps, gradient="forward",
+                              forward_primal=primal)
+        tuner = Tuner(bundle, options, dtype=dtype)
+        compile_and_count(f"forward_gradient_{primal}_batch1",
+                          tuner.lower_step(stack_gains([make_gains(s, dtype=dtype)]),
+                                           TargetInitialState.from_scenario(s, dtype),
+                                           sharding=on_gpu),
+                          forward_primal=primal, chunk_steps=args.chunk_steps,
+                          tuned=list(tuner.space.names))
     print(f"wrote {out_path}")
     return result
 

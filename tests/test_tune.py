@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import tomllib
 
 import jax
@@ -170,6 +171,21 @@ def test_forward_primal_modes_give_value_and_grad(primal):
         assert np.shape(got_aux[k]) == np.shape(want_aux[k])
     for k in want_grad:
         np.testing.assert_allclose(got_grad[k], want_grad[k], rtol=1e-14, atol=1e-14)
+
+
+def test_lowered_step_with_a_sharding_is_the_same_program(tuner, start, nominal_ic):
+    # Abstract arguments placed on a device lower to the program evaluate() and run()
+    # compile, but for the placement written on each argument: how the forward
+    # gradient's kernels get counted for a GPU that is not present
+    # (benchmarks/gpu_kernel_counts.py --forward-gradient).
+    starts = stack_gains([start, start])
+    text = tuner.lower_step(starts, nominal_ic).as_text()
+    cpu = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+    placed = tuner.lower_step(starts, nominal_ic, sharding=cpu).as_text()
+    # The placement: on each argument and result, and the (empty) mesh they refer to.
+    annotation = re.compile(r" \{sdy\.sharding = #sdy\.sharding<[^>]*>\}"
+                            r"|\n *sdy\.mesh @empty_mesh = [^\n]*")
+    assert placed != text and annotation.sub("", placed) == annotation.sub("", text)
 
 
 def test_forward_primal_option_is_checked():

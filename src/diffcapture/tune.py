@@ -164,6 +164,19 @@ class Tuner:
             self.compile_s += time.perf_counter() - t0
         return self._compiled[key]
 
+    def lower_step(self, starts: Gains, ics: TargetInitialState,
+                   sharding: jax.sharding.Sharding | None = None) -> jax.stages.Lowered:
+        """One tuning iteration of these starts and initial states, lowered (no update is
+        active). With `sharding`, every argument becomes an abstract value placed there,
+        as in `Rollout.lower_chunk`: the program a GPU that is only described would run.
+        Nothing runs."""
+        starts, params, ics, opt_state = self._prepare(starts, ics)
+        args = (params, opt_state, starts, ics, jnp.zeros(starts.impedance.m_T.shape[0], bool))
+        if sharding is not None:
+            args = jax.tree_util.tree_map(
+                lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding), args)
+        return self._step.lower(*args)
+
     def evaluate(self, gains: Gains, ics: TargetInitialState) -> dict[str, np.ndarray]:
         """The objective's metrics (loss, J, terms, penalty, margins, grads, ...) of each
         gain set in a batch, without any update."""
