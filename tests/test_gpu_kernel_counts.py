@@ -33,10 +33,13 @@ def test_each_named_target_describes_its_gpu():
 def test_refuses_bad_arguments_naming_them(capsys):
     for argv, field in ((["--target", "h900"], "--target"), (["--unroll", "1,x"], "--unroll"),
                         (["--unroll", "0"], "--unroll"), (["--chunk-steps", "0"],
-                                                          "--chunk-steps")):
+                                                          "--chunk-steps"),
+                        (["--forward-gradient", "shared,twice"], "--forward-gradient")):
         with pytest.raises(SystemExit):
             gpu_kernel_counts.parse_args(argv)
         assert field in capsys.readouterr().err
+    assert gpu_kernel_counts.parse_args(
+        ["--forward-gradient", "shared,per_direction"]).primals == ["shared", "per_direction"]
 
 
 def test_says_how_to_install_the_plugin_when_it_is_missing(monkeypatch):
