@@ -2,13 +2,15 @@
 
 XLA's GPU compiler can compile for a GPU it is only told about (a target description:
 compute capability, multiprocessors, memory; `gpu_targets/*.txtpb`), so the kernels a
-GPU would launch for the step, for the step under vmap and for one iteration of the
-rollout's time loop can be counted on any machine, CPU-only CI included. At batch 1
+GPU would launch for the step, for the step under vmap, for one iteration of the
+rollout's time loop and (`--forward-gradient`) for one step of the tuner's forward-mode
+gradient can be counted on any machine, CPU-only CI included. At batch 1
 each kernel is a launch of a few microseconds on a GPU, so the count is what a change
 meant to shorten the step's chain should be judged by before a GPU times it; it is a
 count, not a time. The counting is benchmarks/profile_step.py's (`hlo_counts`,
 `source_summary`) on the compiled text, and the functions compiled are the package's
-own (`step_stages`, and `Rollout.lower_chunk` with its `sharding` argument).
+own (`step_stages`, `Rollout.lower_chunk` and `Tuner.lower_step` with their `sharding`
+argument).
 
 Needs JAX's CUDA plugin at the installed JAX's version, without the CUDA libraries
 (nothing runs on a GPU):

@@ -5,10 +5,10 @@
 # the two, the Table 2 grid with the 10 x 10 map and the forward-mode gradient of the
 # full 60 s capture (its primal shared, then once per tangent); then eight periods an
 # iteration, XLA's while loops captured in the CUDA graph as well, and two periods an
-# iteration; with the fastest of all five, the
-# step profile (HLO, trace). An unrolled iteration compiles for about as many times
-# longer as it runs periods (2.8 times for four on the 2-core CPU), so the grid and the
-# gradient get limits that fit an unroll of four.
+# iteration; with the fastest of all five, the step profile (HLO, trace). An unrolled
+# iteration compiles for about as many times longer as it runs periods (2.8 times for
+# four on the 2-core CPU), so the grid and the gradient get limits that fit an unroll of
+# four.
 # Each command runs under its own limit and under what is left of WALL_S (default 560),
 # so a slow compilation cannot take the others with it.
 # The controller every two and every four steps (controller.period_steps, both accepted
