@@ -35,6 +35,10 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+# Free of JAX, so importing it here leaves JAX unstarted until main() has set its
+# environment.
+from diffcapture.tune_options import FORWARD_PRIMALS
+
 HERE = Path(__file__).resolve().parent
 TARGETS = HERE / "gpu_targets"
 # The flag every GPU result of this folder was measured with (gpu_env.sh).
@@ -82,8 +86,8 @@ def parse_args(argv=None):
         p.error(f"--unroll: {args.unroll!r} has an unroll below 1")
     args.primals = [m for m in args.forward_gradient.split(",") if m]
     for m in args.primals:
-        if m not in ("shared", "per_direction"):
-            p.error(f"--forward-gradient: {m!r} is not shared or per_direction")
+        if m not in FORWARD_PRIMALS:
+            p.error(f"--forward-gradient: {m!r} is not {' or '.join(FORWARD_PRIMALS)}")
     return args
 
 
@@ -123,6 +127,7 @@ def main(argv=None):
     from diffcapture import (Rollout, Scenario, TargetInitialState, TuneOptions, Tuner,
                              apply_overrides, build_model, make_gains, set_product_forms,
                              stack_gains, step_stages, write_text_file)
+    from diffcapture.pytree import placed_abstract
 
     # A GPU gets smallmath's unrolled products; the host backend here would pick the
     # library forms.
@@ -132,11 +137,6 @@ def main(argv=None):
     gpu = topology.devices[0]
     on_gpu = jax.sharding.SingleDeviceSharding(gpu)
 
-    def abstract(tree):
-        """The pytree with every array an abstract value of its shape on the GPU."""
-        return jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(jnp.shape(x), x.dtype, sharding=on_gpu)
-            if hasattr(x, "dtype") else x, tree)
 
     dtype = jnp.float64 if args.dtype == "float64" else jnp.float32
     s = apply_overrides(Scenario(), args.overrides)
@@ -183,10 +183,10 @@ def main(argv=None):
         if name == "step.vmap_batch1":
             f, fargs = stages["step"]
             one = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], fargs)
-            compile_and_count(name, jax.jit(jax.vmap(f)).lower(*abstract(one)))
+            compile_and_count(name, jax.jit(jax.vmap(f)).lower(*placed_abstract(one, on_gpu)))
         elif name in stages:
             f, fargs = stages[name]
-            compile_and_count(name, jax.jit(f).lower(*abstract(fargs)))
+            compile_and_count(name, jax.jit(f).lower(*placed_abstract(fargs, on_gpu)))
         else:
             sys.exit(f"gpu_kernel_counts: --stages: no stage {name!r}; the stages are "
                      f"{sorted(stages) + ['step.vmap_batch1']}")

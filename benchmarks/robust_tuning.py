@@ -79,6 +79,8 @@ from pathlib import Path
 
 import numpy as np
 
+from diffcapture.tune_options import FORWARD_PRIMALS
+
 METHODS = ("random search", "CMA-ES", "gradient", "hybrid")
 
 
@@ -118,7 +120,7 @@ def _args(argv=None):
                          "estimated from PAIRS antithetic pairs of evaluations, instead of "
                          "the autodiff gradient")
     ap.add_argument("--differentiated-s", type=float, default=None)
-    ap.add_argument("--forward-primal", default="shared", choices=("shared", "per_direction"),
+    ap.add_argument("--forward-primal", default="shared", choices=FORWARD_PRIMALS,
                     help="the gradient's undifferentiated rollout once or once per tuned "
                     "gain (TuneOptions.forward_primal)")
     ap.add_argument("--chunk-steps", type=int, default=None,

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import jax
 
+from diffcapture.tune_options import FORWARD_PRIMALS
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -40,7 +42,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-checkpoint", action="store_true")
     p.add_argument("--gradient", choices=("reverse", "forward"), default="reverse",
                    help="autodiff mode of the tuner's gradient")
-    p.add_argument("--forward-primal", choices=("shared", "per_direction"), default="shared",
+    p.add_argument("--forward-primal", choices=FORWARD_PRIMALS, default="shared",
                    help="forward mode: the undifferentiated rollout once or once per tuned "
                    "gain (TuneOptions.forward_primal)")
     p.add_argument("--float32", action="store_true", help="float32 instead of float64")

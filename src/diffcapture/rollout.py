@@ -33,6 +33,7 @@ from diffcapture.control import Gains
 from diffcapture.measurement import default_noise, noise_is_on
 from diffcapture.mjcf import ModelBundle
 from diffcapture.physics import CompileChoices, Physics, check_physics, plant_of
+from diffcapture.pytree import placed_abstract
 from diffcapture.scenario import Scenario
 from diffcapture.signals import (ACCUMULATOR_FIELDS, SIGNAL_INDEX, Accumulators, accumulate,
                                  initial_accumulators, signal_thresholds)
@@ -232,9 +233,7 @@ class Rollout:
         whose compiled text is what that GPU would run. Nothing runs."""
         *arrays, noise_on = self._first_chunk_args(gains, ics, physics)
         if sharding is not None:
-            arrays = jax.tree_util.tree_map(
-                lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding),
-                arrays)
+            arrays = placed_abstract(arrays, sharding)
         return self._chunk.lower(*arrays, noise_on)
 
     def seconds_per_step(self, gains: Gains, ics: TargetInitialState,

@@ -27,6 +27,7 @@ from diffcapture.gains_io import load_gains
 from diffcapture.grids import table2_gains
 from diffcapture.mjcf import ModelBundle
 from diffcapture.objective import GainSpace, make_objective, make_optimizer, make_step
+from diffcapture.pytree import placed_abstract
 from diffcapture.requirements import REQUIREMENTS
 from diffcapture.scenario import Scenario, require
 from diffcapture.tune_options import TuneOptions
@@ -173,8 +174,7 @@ class Tuner:
         starts, params, ics, opt_state = self._prepare(starts, ics)
         args = (params, opt_state, starts, ics, jnp.zeros(starts.impedance.m_T.shape[0], bool))
         if sharding is not None:
-            args = jax.tree_util.tree_map(
-                lambda x: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=sharding), args)
+            args = placed_abstract(args, sharding)
         return self._step.lower(*args)
 
     def evaluate(self, gains: Gains, ics: TargetInitialState) -> dict[str, np.ndarray]:
