@@ -37,7 +37,7 @@ from pathlib import Path
 
 # Free of JAX, so importing it here leaves JAX unstarted until main() has set its
 # environment.
-from diffcapture.tune_options import FORWARD_PRIMALS
+from diffcapture import FORWARD_PRIMALS
 
 HERE = Path(__file__).resolve().parent
 TARGETS = HERE / "gpu_targets"
@@ -126,8 +126,8 @@ def main(argv=None):
     import profile_step
     from diffcapture import (Rollout, Scenario, TargetInitialState, TuneOptions, Tuner,
                              apply_overrides, build_model, make_gains, set_product_forms,
-                             stack_gains, step_stages, write_text_file)
-    from diffcapture.pytree import placed_abstract
+                             placed_abstract, stack_gains, step_stages,
+                             write_text_file)
 
     # A GPU gets smallmath's unrolled products; the host backend here would pick the
     # library forms.

@@ -79,7 +79,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffcapture.tune_options import FORWARD_PRIMALS
+from diffcapture import FORWARD_PRIMALS
 
 METHODS = ("random search", "CMA-ES", "gradient", "hybrid")
 

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import jax
 
-from diffcapture.tune_options import FORWARD_PRIMALS
+from diffcapture import FORWARD_PRIMALS
 
 
 def main(argv=None) -> int:
