@@ -119,7 +119,9 @@ def penalty_contact_numpy(nm: NumpyModel, d: mujoco.MjData, ws: Workspace):
     s, lay, m = nm.scenario, nm.layout, nm.model
     params = s.contact
     tb = lay.target_body
-    t_center, t_rot = d.xipos[tb, :2].copy(), d.xmat[tb].reshape(3, 3)[:2, :2].copy()
+    # Each box's geometry about its frame's origin, its wrench about its centre of mass
+    # (the target's may be offset: target.com_offset), as diffcapture.contact does.
+    t_center, t_rot = d.xpos[tb, :2].copy(), d.xmat[tb].reshape(3, 3)[:2, :2].copy()
     t_half = np.full(2, s.target.target_side / 2)
     t_twist = _twist(m, d, tb, ws)
     p_half = np.array([s.plate.plate_thickness / 2, s.plate.height / 2])
@@ -128,7 +130,7 @@ def penalty_contact_numpy(nm: NumpyModel, d: mujoco.MjData, ws: Workspace):
     target_pts = _corners(t_center, t_rot, t_half)
     for k in range(s.arms.n_arms):
         body = int(lay.plate_bodies[k])
-        p_center = d.xipos[body, :2].copy()
+        p_center = d.xpos[body, :2].copy()
         p_rot = d.xmat[body].reshape(3, 3)[:2, :2].copy()
         p_twist = _twist(m, d, body, ws)
         plate_pts = _corners(p_center, p_rot, p_half)
@@ -139,7 +141,7 @@ def penalty_contact_numpy(nm: NumpyModel, d: mujoco.MjData, ws: Workspace):
         pts = np.concatenate([plate_pts, target_pts])
         f_plate = np.concatenate([f1, -f2])
         f_total = f_plate.sum(0)
-        r_p, r_t = pts - p_center, pts - t_center
+        r_p, r_t = pts - np.array(p_twist[2]), pts - np.array(t_twist[2])
         tau_plate = np.sum(r_p[:, 0] * f_plate[:, 1] - r_p[:, 1] * f_plate[:, 0])
         tau_target = -np.sum(r_t[:, 0] * f_plate[:, 1] - r_t[:, 1] * f_plate[:, 0])
         xfrc[body, :2] += f_total

@@ -78,13 +78,27 @@ def _momentum(m: mujoco.MjModel, qpos: np.ndarray, qvel: np.ndarray):
     return np.array(P), np.array(L)
 
 
-@pytest.fixture(scope="module", params=["mjx", "fused"])
+# A target whose centre of mass sits away from its box's centre (target.com_offset, of
+# the size the Monte-Carlo dispersion draws): the contact's torque on it must then be
+# taken about the centre of mass, where the wrench is applied, or the angular momentum
+# drifts by about the offset times the impulse (2.2e-2 of it over this 1 s run when it
+# was taken about the box's centre, against 1.8e-5 now). The contact code is the same for both dynamics, and the fused
+# dynamics equals MJX's with an offset (test_planar.py), so the cheaper compile serves.
+COM_OFFSET = (0.05, 0.1)  # m, target frame
+
+
+@pytest.fixture(scope="module", params=["mjx", "fused", "fused, offset centre of mass"])
 def free_floating(scenario, request):
-    """The default scenario with the base thrusters off, with MJX's dynamics and with
-    the fused planar one (simulation.dynamics)."""
+    """The default scenario with the base thrusters off, with MJX's dynamics, with the
+    fused planar one (simulation.dynamics), and with the fused one and a target whose
+    centre of mass is offset."""
+    dynamics, _, offset = request.param.partition(", ")
+    target = (dataclasses.replace(scenario.target, com_offset=COM_OFFSET) if offset
+              else scenario.target)
     return dataclasses.replace(
-        scenario, controller=dataclasses.replace(scenario.controller, base_thrusters=False),
-        simulation=dataclasses.replace(scenario.simulation, dynamics=request.param))
+        scenario, target=target,
+        controller=dataclasses.replace(scenario.controller, base_thrusters=False),
+        simulation=dataclasses.replace(scenario.simulation, dynamics=dynamics))
 
 
 @pytest.fixture(scope="module")

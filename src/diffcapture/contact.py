@@ -155,16 +155,19 @@ def penalty_contact(bundle: ModelBundle, d: mjx.Data, params=None):
     wrenches, forces, gaps = {}, [], []
     target_body = int(lay.target_body)
     out_of_plane = jnp.zeros(3, d.qpos.dtype)  # f_z, tau_x, tau_y
+    t_com = t_twist[2]
     for k in range(n):
-        body, p_center = plates[k], poses[k][0]
+        body, p_com = plates[k], p_twists[k][2]
         pts = batch[0].reshape(n, 8, 2)[k]
         # The forces on the plate at its own corners, then at the target's (kept as two
         # parts: a GPU would launch their concatenation as a kernel of its own).
         on_plate = (f_pts[k, 0], -f_pts[k, 1])
         corners = (pts[:4], pts[4:])
         f_total = total_of(on_plate)
-        tau_plate = total_of([cross2(p - p_center, f) for p, f in zip(corners, on_plate)])
-        tau_target = total_of([cross2(p - t_center, -f) for p, f in zip(corners, on_plate)])
+        # Torques about each body's centre of mass, where MuJoCo applies xfrc_applied:
+        # the target's may sit away from its box's centre (target.com_offset).
+        tau_plate = total_of([cross2(p - p_com, f) for p, f in zip(corners, on_plate)])
+        tau_target = total_of([cross2(p - t_com, -f) for p, f in zip(corners, on_plate)])
         for b, w in ((body, jnp.concatenate([f_total, out_of_plane, tau_plate[None]])),
                      (target_body,
                       jnp.concatenate([-f_total, out_of_plane, tau_target[None]]))):
