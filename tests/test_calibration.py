@@ -165,7 +165,7 @@ def test_element_rows_reuse_the_table2_row_of_the_nominal_gains():
 def calibrate_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("calibrate")
     args = ["calibrate", "--n", "2", "--seed", "5", "--duration", str(DURATION),
-            "--max-batch", str(MAX_BATCH), "--out", str(out), "--quiet"]
+            "--allow-short", "--max-batch", str(MAX_BATCH), "--out", str(out), "--quiet"]
     assert cli.main(args) == 0
     return out, args
 
@@ -211,11 +211,29 @@ def test_calibrate_resumes_without_computing(calibrate_run, capsys):
 
 
 @pytest.mark.parametrize("flag, value", [("--n", "0"), ("--duration", "-1"),
-                                         ("--max-batch", "0")])
+                                         ("--duration", "inf"), ("--duration", "1e9"),
+                                         ("--max-batch", "0"), ("--seed", "-1")])
 def test_calibrate_refuses_bad_input_in_one_line(flag, value, tmp_path, capsys):
     rc = cli.main(["calibrate", flag, value, "--out", str(tmp_path), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and flag in err[0] and "allowed" in err[0]
+
+
+def test_calibrate_checks_its_run_and_its_folder_before_any_work(tmp_path, capsys):
+    """As the other batch jobs do: a run too short to judge the hold needs
+    --allow-short, and a file in --out that the tool did not write is left alone unless
+    --force."""
+    out = tmp_path / "cal"
+    out.mkdir()
+    (out / "calibration.csv").write_text("mine")
+    base = ["calibrate", "--n", "1", "--narrative-only", "--out", str(out), "--quiet"]
+    assert cli.main(base + ["--duration", str(DURATION)]) == 2
+    assert "--allow-short" in capsys.readouterr().err
+    assert cli.main(base + ["--duration", str(DURATION), "--allow-short"]) == 2
+    err = capsys.readouterr().err
+    assert str(out / "calibration.csv") in err and "--force" in err
+    assert (out / "calibration.csv").read_text() == "mine"
+    assert sorted(p.name for p in out.iterdir()) == ["calibration.csv"]
 
 
 def test_score_reads_each_combinations_own_nominal_and_worst_elements():

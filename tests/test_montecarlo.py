@@ -16,6 +16,7 @@ import dataclasses
 import importlib.util
 import json
 import math
+import re
 from pathlib import Path
 
 import jax
@@ -112,6 +113,26 @@ def test_sampler_moments_match_the_distributions(scenario):
                                s.values["motion.speed_cm_s"], rtol=1e-15)
 
 
+@pytest.mark.parametrize("low, high", [(5000.0, 6000.0), (2000.0, 2100.0)])
+def test_truncated_normal_far_in_a_tail_stays_at_its_near_end(scenario, low, high):
+    """A window tens of standard deviations from the mean (here 228 above, 62 below: the
+    mean defaults to the scenario's 2721 kg), where the normal CDF underflows: the draws
+    crowd the end nearer the mean, as the truncated normal does. There its excess over
+    that end is nearly exponential: E = sd (1/c - 2/c^3 + 10/c^5) at c standard
+    deviations (Mills' ratio; the next term, 74/c^7, is below 1e-11 here), with a
+    standard error of about sd / (c sqrt(n))."""
+    mu, sd = 2721.0, 10.0
+    spec = _spec(scenario, target__mass={"distribution": "truncated_normal", "std": sd,
+                                         "low": low, "high": high})
+    x = draw_samples(spec, scenario, N_MOMENTS).values["target.mass"]
+    assert x.min() >= low and x.max() <= high
+    near = low if low > mu else high
+    c = abs(near - mu) / sd
+    excess = np.abs(x - near)
+    expected = sd * (1 / c - 2 / c**3 + 10 / c**5)
+    assert abs(excess.mean() - expected) < N_SE * sd / (c * math.sqrt(N_MOMENTS))
+
+
 def test_same_seed_same_samples_and_streams_per_parameter(scenario):
     mass = {"distribution": "normal", "std": 100.0}
     friction = {"distribution": "uniform", "low": 0.0, "high": 0.1}
@@ -167,12 +188,20 @@ BAD_SPECS = [
      "controller.delay_steps.high = 1.5"),
     ({"seed": 1, "target": {"mass": {"distribution": "normal", "std": "big"}}},
      "target.mass.std = 'big'"),
+    # numbers beyond what the scenario accepts, refused before numpy overflows on them
+    ({"seed": 1, "target": {"mass": {"distribution": "uniform", "low": -1e308,
+                                     "high": 1.7e308}}}, "target.mass.low = -1e+308"),
+    ({"seed": 1, "controller": {"delay_steps": {"distribution": "fixed", "value": 1e10}}},
+     "controller.delay_steps.value = 1e+10"),
+    ({"seed": 1, "controller": {"delay_steps": {"distribution": "uniform", "low": 0,
+                                                "high": 50000}}},
+     "controller.delay_steps.high = 50000"),
 ]
 
 
 @pytest.mark.parametrize("data,message", BAD_SPECS, ids=[m for _, m in BAD_SPECS])
 def test_bad_specs_are_refused_naming_the_field(scenario, data, message):
-    with pytest.raises(ScenarioError, match=message.replace("(", r"\(").replace(".", r"\.")):
+    with pytest.raises(ScenarioError, match=re.escape(message)):
         spec_from_dict(data, scenario, "spec.toml")
 
 
@@ -184,6 +213,14 @@ def test_draws_outside_the_plant_are_refused(scenario):
                                           "high": 3.0})
     with pytest.raises(ScenarioError, match="target.com_x: drew a value outside"):
         draw_samples(spec, scenario, 5)
+    # the scenario's bounds: positives >= MIN_POSITIVE, every value |x| <= MAX_MAGNITUDE
+    spec = _spec(scenario, target__mass={"distribution": "fixed", "value": 1e-30})
+    with pytest.raises(ScenarioError, match="target.mass: drew 1e-30, allowed >= 1e-12"):
+        draw_samples(spec, scenario, 5)
+    spec = _spec(scenario, noise__base_x_std_m={"distribution": "normal", "mean": 0.0,
+                                                 "std": 1e12})  # 50 draws: |x| > std
+    with pytest.raises(ScenarioError, match=r"noise.base_x_std_m: drew .*\|x\| <= 1e\+12"):
+        draw_samples(spec, scenario, 50)
 
 
 def test_the_command_refuses_a_bad_spec_with_one_line(tmp_path, capsys):
@@ -388,6 +425,15 @@ def test_command_writes_every_file(tmp_path, mc):
     assert len(list((out / "worst" / "scenario").glob("rank1_sample*.toml"))) == 1
     for name in ("README.md", "spec.toml", "histograms.png", "success_vs_parameters.png"):
         assert (out / name).stat().st_size > 0, name
+    # --allow-short: the hold is not judged, so a sample passes on the other requirements
+    # alone (as in grid, range and nominal), and no hold failure rate is reported.
+    stats = summary["gain_sets"]["scenario"]
+    assert stats["not_judged"] == ["hold"] and "hold" not in stats["failure_rates"]
+    table = [dict(zip(header, r.split(","))) for r in rows[1:]]
+    others = [r for r in REQUIREMENTS if r != "hold"]
+    expected = [all(row[f"{r}_met"] == "True" for r in others) for row in table]
+    assert [row["passed"] == "True" for row in table] == expected
+    assert stats["success"]["k"] == sum(expected)
 
 
 def test_benchmark_cpu_scale(tmp_path, mc):

@@ -108,6 +108,9 @@ TUPLE_CASES = [
     ("controller.base_pose_noise", "[-0.001, 0.0, 0.0]"),
     ("controller.endpoint_rate_noise", "[0.0, 0.0]"),
     ("controller.base_rate_noise", "[0.0, inf, 0.0]"),
+    ("controller.endpoint_measurement_bias", "[1.0, 2.0]"),
+    ("controller.endpoint_measurement_bias", "[[0.0, 0.0, 0.0], [0.0, 0.0]]"),
+    ("controller.base_measurement_bias", "[[0.0, 0.0, 0.0]]"),
     ("cost.reference_scales", "[0.05, 0.03, 10, 10, 10, 0.005, 0.0]"),
     ("arms.links", "[]"), ("arms.links", "[{ mass = 1.0 }]"), ("arms.links", "3"),
     ("arms.links", "[{ mass = 1e-300, length = 1.0, inertia_about_joint = 1.0 }]"),
@@ -333,6 +336,20 @@ def test_bad_output_files_are_refused(argv, tmp_path, capsys):
     rc, _, err = run_cli([a.format(**paths) for a in argv], capsys)
     assert_refused(rc, err)
     assert (tmp_path / "file").read_text() == "mine" and not paths["missing"].exists()
+
+
+@pytest.mark.parametrize("argv", [["scenario", "--write", "{file}"], ["export-mjcf", "{file}"]])
+def test_an_existing_output_file_is_replaced_only_with_force(argv, tmp_path, capsys):
+    """A file named on the command line may be the user's edited copy: refused by name
+    unless --force, which then replaces it."""
+    f = tmp_path / "mine.toml"
+    f.write_text("mine")
+    args = [a.format(file=f) for a in argv]
+    rc, _, err = run_cli(args, capsys)
+    assert_refused(rc, err, str(f), "--force")
+    assert f.read_text() == "mine"
+    rc, _, _ = run_cli(args + ["--force"], capsys)
+    assert rc == 0 and f.read_text() != "mine"
 
 
 def test_internal_error_prints_one_line_and_writes_the_traceback(monkeypatch, capsys):

@@ -241,3 +241,20 @@ def test_cli_refuses_bad_scenario(tmp_path, capsys):
     assert rc == 2
     assert "plate.mass" in capsys.readouterr().err
     assert not (tmp_path / "x.xml").exists()
+
+
+@pytest.mark.parametrize("override, named", [
+    # last links pointing back along -x: the plates would face away from the target
+    ("arms.joint_angles_deg=[[90, 90, 0], [-90, -90, 0]]", "arms.joint_angles_deg[0]"),
+    ("arms.joint_angles_deg=[[60, -60, 0], [-180, 0, 0]]", "arms.joint_angles_deg[1]"),
+    # arms mounted so far back that the target, placed in front of the plates, would
+    # sit inside the base
+    ("arms.mount_points=[[-3, 0.5], [-3, -0.5]]", "overlap the base"),
+])
+def test_a_pose_whose_plates_cannot_meet_the_target_is_refused(override, named, tmp_path,
+                                                                capsys):
+    path = tmp_path / "m.xml"
+    rc = cli.main(["export-mjcf", str(path), "--set", override])
+    err = capsys.readouterr().err
+    assert rc == 2 and named in err and "allowed" in err and "Traceback" not in err
+    assert not path.exists()

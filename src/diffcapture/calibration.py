@@ -24,7 +24,7 @@ import numpy as np
 from diffcapture.batch import BatchRun, Progress, run_batch
 from diffcapture.conditions import nominal_direction_speed, target_states
 from diffcapture.errors import ScenarioError
-from diffcapture.evaluation import Evaluation, evaluate
+from diffcapture.evaluation import Evaluation, evaluate, without_judging
 from diffcapture.gains_io import gains_batch, scenario_gains
 from diffcapture.grids import table2_grid
 from diffcapture.physics import (Physics, default_physics, scenario_with_physics,
@@ -300,8 +300,11 @@ def run_calibration(s: Scenario, design: dict[str, np.ndarray], *,
                     duration: float | None = None, max_batch: int | None = None,
                     cache_dir: str | Path | None = None, progress: Progress | None = None,
                     devices=None, part: tuple[int, int] | None = None,
-                    table2: bool = True) -> CalibrationResult:
-    """Every combination of the design on its elements (element_rows), one batch."""
+                    table2: bool = True,
+                    not_judged: tuple[str, ...] = ()) -> CalibrationResult:
+    """Every combination of the design on its elements (element_rows), one batch. The
+    requirements in `not_judged` (the hold, for a run shorter than the hold time that
+    was asked for explicitly) count neither for nor against a verdict."""
     n = len(design[CHOICE_NAMES[0]])
     rows, d, v, w, i_nominal, i_worst = element_rows(s, table2)
     m = len(rows)
@@ -314,6 +317,8 @@ def run_calibration(s: Scenario, design: dict[str, np.ndarray], *,
     run = run_batch(s, gains, ics, physics=physics, duration=duration, max_batch=max_batch,
                     cache_dir=cache_dir, progress=progress, devices=devices, part=part)
     ev = evaluate(run.result, s)
+    if not_judged:
+        ev = without_judging(ev, tuple(not_judged))
     paper = table2_grid(s).paper_pass if table2 else ()
     return score(ev, n, paper, i_nominal, i_worst, design, run, run.result.duration)
 

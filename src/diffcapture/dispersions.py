@@ -36,20 +36,13 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-from scipy import special
 
 from diffcapture.conditions import TargetInitialState, nominal_direction_speed, target_states
+from diffcapture.distributions import DISTRIBUTIONS, Distribution, draw, draw_integer
 from diffcapture.errors import ScenarioError
 from diffcapture.physics import Physics, broadcast_physics, default_physics, replace_physics
-from diffcapture.scenario import Scenario
+from diffcapture.scenario import MAX_DELAY_STEPS, MAX_MAGNITUDE, MIN_POSITIVE, Scenario
 
-DISTRIBUTIONS = {
-    "fixed": ("value",),
-    "normal": ("mean", "std"),
-    "uniform": ("low", "high"),
-    "log_uniform": ("low", "high"),
-    "truncated_normal": ("mean", "std", "low", "high"),
-}
 # Keys that default to the scenario's value when left out.
 _NOMINAL_DEFAULT = ("value", "mean")
 
@@ -104,17 +97,6 @@ NOISE_SEED_STREAM = 2**20
 
 
 @dataclass(frozen=True)
-class Distribution:
-    """One parameter's distribution: `kind` in DISTRIBUTIONS and its numbers."""
-
-    kind: str
-    params: Mapping[str, float]
-
-    def describe(self) -> str:
-        return self.kind + "(" + ", ".join(f"{k}={v:g}" for k, v in self.params.items()) + ")"
-
-
-@dataclass(frozen=True)
 class DispersionSpec:
     """A validated spec: the seed and one Distribution per dispersed parameter."""
 
@@ -164,8 +146,10 @@ def nominal_values(s: Scenario) -> dict[str, float]:
 
 
 def _number(v: Any, where: str) -> float:
-    if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)):
-        raise ScenarioError(f"{where} = {v!r} is out of range: allowed a finite number")
+    if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            and abs(v) <= MAX_MAGNITUDE):
+        raise ScenarioError(f"{where} = {v!r} is out of range: allowed a finite number "
+                            f"(|x| <= {MAX_MAGNITUDE:g})")
     return float(v)
 
 
@@ -207,9 +191,9 @@ def _distribution(name: str, table: Any, nominal: float, where: str) -> Distribu
             raise ScenarioError(f"{where}.distribution = {kind!r}: allowed fixed or uniform "
                                 "(over whole steps)")
         for k, v in params.items():
-            if v != int(v) or v < 0:
+            if v != int(v) or not 0 <= v <= MAX_DELAY_STEPS:
                 raise ScenarioError(f"{where}.{k} = {v:g} is out of range: allowed an "
-                                    "integer >= 0")
+                                    f"integer in [0, {MAX_DELAY_STEPS}]")
     return Distribution(kind=kind, params=params)
 
 
@@ -254,40 +238,6 @@ def default_spec_path() -> Path:
     return Path(__file__).parent / "data" / "dispersion.toml"
 
 
-# ---------------------------------------------------------------------------------------
-# Sampling (host, numpy float64)
-
-
-def draw(dist: Distribution, rng: np.random.Generator, shape) -> np.ndarray:
-    """Values of one distribution, float64 (integers for an integer uniform)."""
-    p = dist.params
-    if dist.kind == "fixed":
-        return np.full(shape, p["value"])
-    if dist.kind == "normal":
-        return rng.normal(p["mean"], p["std"], shape)
-    if dist.kind == "uniform":
-        return rng.uniform(p["low"], p["high"], shape)
-    if dist.kind == "log_uniform":
-        return np.exp(rng.uniform(math.log(p["low"]), math.log(p["high"]), shape))
-    # truncated normal by inverse CDF on the side of the mean where the tail is thinner
-    # (the mirror image for a window above the mean), which keeps ndtri away from 1.
-    mu, sd = p["mean"], p["std"]
-    a, b = (p["low"] - mu) / sd, (p["high"] - mu) / sd
-    sign = 1.0
-    if a > 0:
-        a, b, sign = -b, -a, -1.0
-    u = rng.uniform(special.ndtr(a), special.ndtr(b), shape)
-    z = np.clip(special.ndtri(u), a, b)
-    return mu + sign * sd * z
-
-
-def _draw_integer(dist: Distribution, rng: np.random.Generator, n: int) -> np.ndarray:
-    if dist.kind == "fixed":
-        return np.full(n, int(dist.params["value"]), np.int32)
-    return rng.integers(int(dist.params["low"]), int(dist.params["high"]), n,
-                        endpoint=True).astype(np.int32)
-
-
 @dataclass
 class Samples:
     """N drawn samples: each parameter's values ((n,) or (n, n_arms) per arm), and the
@@ -313,7 +263,7 @@ def draw_samples(spec: DispersionSpec, scenario: Scenario, n: int) -> Samples:
         rng = np.random.default_rng(np.random.SeedSequence(spec.seed, spawn_key=(index,)))
         shape = (n, n_arms) if name in PER_ARM else (n,)
         if PARAMETERS[name][1] == "integer":
-            values[name] = _draw_integer(dist, rng, n)
+            values[name] = draw_integer(dist, rng, n)
         else:
             values[name] = draw(dist, rng, shape)
     _check_drawn(values, scenario)
@@ -327,10 +277,14 @@ def draw_samples(spec: DispersionSpec, scenario: Scenario, n: int) -> Samples:
 
 def _check_drawn(values: Mapping[str, np.ndarray], scenario: Scenario) -> None:
     """A drawn value outside what the plant allows is refused, naming the parameter."""
-    tests = {"positive": (lambda v: v > 0, "> 0"),
+    tests = {"positive": (lambda v: v >= MIN_POSITIVE, f">= {MIN_POSITIVE:g}"),
              "non_negative": (lambda v: v >= 0, ">= 0")}
     for name, v in values.items():
         rule = PARAMETERS[name][1]
+        if not np.all(np.abs(v) <= MAX_MAGNITUDE):
+            bad = v[~(np.abs(v) <= MAX_MAGNITUDE)].ravel()[0]
+            raise ScenarioError(f"{name}: drew {bad:g}, allowed |x| <= {MAX_MAGNITUDE:g}; "
+                                "narrow the distribution")
         if rule in tests and not np.all(tests[rule][0](v)):
             bad = v[~tests[rule][0](v)].ravel()[0]
             raise ScenarioError(f"{name}: drew {bad:g}, allowed {tests[rule][1]}; bound the "

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from diffcapture.errors import ScenarioError
 from diffcapture.mjx_compat import mjx
 from diffcapture.planar_tree import planar_tree
 
@@ -123,6 +124,27 @@ def target_initial_position(s: Scenario) -> tuple[float, float]:
     return front + s.target.initial_gap + s.target.target_side / 2, 0.0
 
 
+def check_deployed_pose(s: Scenario) -> None:
+    """Refuses a pose in which the plates cannot meet the target's -x face as the model
+    assumes (the target is placed in front of the foremost plate, moving along -x): each
+    last link must point within 90 deg of +x, and the target must lie clear of the base."""
+    g = deployed_geometry(s)
+    for k, angle in enumerate(np.degrees(g["last_link_angles"])):
+        wrapped = (angle + 180.0) % 360.0 - 180.0
+        if not abs(wrapped) < 90.0:
+            raise ScenarioError(
+                f"arms.joint_angles_deg[{k}] = {list(s.arms.joint_angles_deg[k])} puts arm "
+                f"{k + 1}'s last link at {wrapped:.4g} deg from +x: allowed within 90 deg "
+                "of +x (the sum of an arm's angles), so that its plate faces the target")
+    near_face = float(g["plate_front_x"].max()) + s.target.initial_gap
+    if not near_face > s.base.size / 2:
+        raise ScenarioError(
+            f"arms.joint_angles_deg / arms.mount_points: the plates' front reaches "
+            f"x = {near_face - s.target.initial_gap:.4g} m, so the target would overlap "
+            f"the base (its +x face at {s.base.size / 2:.4g} m): allowed a pose whose "
+            "plates reach beyond the base")
+
+
 def _arm_xml(s: Scenario, k: int) -> str:
     """Nested bodies of arm k (1-based names), last link carrying plate and endpoint site."""
     mx, my = s.arms.mount_points[k]
@@ -160,6 +182,7 @@ def _arm_xml(s: Scenario, k: int) -> str:
 
 def scenario_to_mjcf(s: Scenario) -> str:
     """MJCF text of the scenario: plain MuJoCo can load, simulate and view it."""
+    check_deployed_pose(s)
     tx, ty = target_initial_position(s)
     half_base = s.base.size / 2
     half_target = s.target.target_side / 2

@@ -30,7 +30,7 @@ import numpy as np
 from diffcapture.batch import BatchRun, Progress, run_batch
 from diffcapture.dispersions import Samples
 from diffcapture.envelope import batch_feasible
-from diffcapture.evaluation import Evaluation, evaluate
+from diffcapture.evaluation import Evaluation, evaluate, without_judging
 from diffcapture.gains_io import gains_from_tables
 from diffcapture.physics import scenario_with_physics
 from diffcapture.requirements import REQUIREMENTS
@@ -147,10 +147,12 @@ class MonteCarloResult:
                 "passed_outside_bound": int(ev.passed[~feasible].sum()),
                 "half_width_vs_N": half_width_table(success["p"]),
                 "failure_rates": {r: proportion(int((~ev.met[r]).sum()), n)
-                                  for r in REQUIREMENTS},
+                                  for r in REQUIREMENTS if r not in ev.not_judged},
+                "not_judged": list(ev.not_judged),
                 "diverged": int(ev.diverged.sum()),
                 "J": quantiles(ev.J),
-                "margins": {r: quantiles(ev.margins[r]) for r in REQUIREMENTS},
+                "margins": {r: quantiles(ev.margins[r]) for r in REQUIREMENTS
+                            if r not in ev.not_judged},
                 "min_margin": quantiles(np.where(np.isfinite(min_margin(ev)),
                                                  min_margin(ev), np.nan)),
             }
@@ -202,9 +204,12 @@ def run_montecarlo(scenario: Scenario, samples: Samples,
                    gain_sets: Sequence[tuple[str, Mapping[str, Any]]], *,
                    duration: float | None = None, max_batch: int | None = None,
                    cache_dir: str | Path | None = None, progress: Progress | None = None,
-                   devices=None, dtype=None) -> MonteCarloResult:
+                   devices=None, dtype=None,
+                   not_judged: tuple[str, ...] = ()) -> MonteCarloResult:
     """Runs every sample with every gain set (name, gain tables) in one batch, set-major
-    (element g * n + i is set g on sample i), and evaluates it."""
+    (element g * n + i is set g on sample i), and evaluates it. The requirements in
+    `not_judged` (the hold, for a run shorter than the hold time that was asked for
+    explicitly) count neither for nor against a sample's success."""
     n, g = samples.n, len(gain_sets)
     one = [jax.tree_util.tree_map(np.asarray, gains_from_tables(t, scenario))
            for _, t in gain_sets]
@@ -216,6 +221,8 @@ def run_montecarlo(scenario: Scenario, samples: Samples,
                     duration=duration, max_batch=max_batch, cache_dir=cache_dir,
                     progress=progress, devices=devices, dtype=dtype)
     ev = evaluate(run.result, scenario)
+    if not_judged:
+        ev = without_judging(ev, tuple(not_judged))
     return MonteCarloResult(
         scenario=scenario, samples=samples, names=[name for name, _ in gain_sets],
         tables=[dict(t) for _, t in gain_sets],

@@ -31,11 +31,17 @@ def _nearest_existing(path: Path) -> Path:
     return p
 
 
-def check_output_file(path: str | Path, what: str = "output file") -> Path:
-    """A file the command will write: its folder exists, and the path is no folder."""
+def check_output_file(path: str | Path, what: str = "output file", *,
+                      force: bool = False) -> Path:
+    """A file the command will write: its folder exists, the path is no folder, and no
+    file is there already unless `force` (a file named on the command line may hold the
+    user's own edits, and it has no folder manifest to say who wrote it)."""
     path = Path(path)
     if path.is_dir():
         raise OutputPathError(f"{what} {path}: is a folder, expected a file name")
+    if path.exists() and not force:
+        raise OutputPathError(f"{what} {path}: exists and would be overwritten; move it "
+                              "away or pass --force")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.exists():
         existing = _nearest_existing(parent)

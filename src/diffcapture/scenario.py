@@ -468,6 +468,8 @@ class Scenario:
 # mjMINVAL = 1e-15 with an error, which this bound keeps well away from.
 MAX_MAGNITUDE = 1.0e12
 MIN_POSITIVE = 1.0e-12
+# The longest exchange delay (physics steps): 20 s at the default 2 ms step.
+MAX_DELAY_STEPS = 10000
 # Time step bounds: below 1 microsecond a 60 s run is 6e7 steps (see the step budget of
 # the command line); above 10 ms the explicit integrator misses the plate spring's 21 ms
 # period (Spring defaults).
@@ -547,6 +549,11 @@ def check_gain(name: str, value: Any, where: str = "", n_arms: int | None = None
 def require(ok: bool, name: str, allowed: str, value: Any) -> None:
     if not ok:
         raise ScenarioError(f"{name} = {short_repr(value)} is out of range: allowed {allowed}")
+
+
+def _sequence_of(value: Any, n: int) -> bool:
+    """A tuple or list of n entries (checked before its entries are read)."""
+    return isinstance(value, (tuple, list)) and len(value) == n
 
 
 def _finite(name: str, value: Any) -> None:
@@ -680,7 +687,7 @@ def validate(s: Scenario) -> None:
     _choice("controller.variant", ctl.variant, ("paper", "reaction_aware"))
     _non_negative("controller.pinv_damping", ctl.pinv_damping)
     _integer("controller.period_steps", ctl.period_steps, 1, MAX_STEP_COUNT)
-    _integer("controller.delay_steps", ctl.delay_steps, 0, 10000)
+    _integer("controller.delay_steps", ctl.delay_steps, 0, MAX_DELAY_STEPS)
     act = s.actuators
     require(isinstance(act.limits, bool), "actuators.limits", "true or false", act.limits)
     for name in ("base_force_limit", "base_torque_limit", "joint_torque_limit"):
@@ -689,12 +696,12 @@ def validate(s: Scenario) -> None:
         _non_negative(f"actuators.{name}", getattr(act, name))
     require(isinstance(ctl.base_thrusters, bool), "controller.base_thrusters",
              "true or false", ctl.base_thrusters)
-    require(len(ctl.base_measurement_bias) == 3, "controller.base_measurement_bias",
+    require(_sequence_of(ctl.base_measurement_bias, 3), "controller.base_measurement_bias",
             "three numbers (x m, y m, attitude rad)", ctl.base_measurement_bias)
     for v in ctl.base_measurement_bias:
         _finite("controller.base_measurement_bias", v)
-    require(len(ctl.endpoint_measurement_bias) == arms.n_arms
-            and all(len(row) == 3 for row in ctl.endpoint_measurement_bias),
+    require(_sequence_of(ctl.endpoint_measurement_bias, arms.n_arms)
+            and all(_sequence_of(row, 3) for row in ctl.endpoint_measurement_bias),
             "controller.endpoint_measurement_bias",
             f"one (x m, y m, angle rad) triple per arm ({arms.n_arms})",
             ctl.endpoint_measurement_bias)

@@ -7,9 +7,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from diffcapture.cli.common import (add_batch_arguments, add_scenario_arguments,
-                                    chunk_cache, progress_bar, run_in_parts,
-                                    scenario_from_args)
-from diffcapture.errors import ScenarioError
+                                    check_max_batch, check_number, chunk_cache, out_folder,
+                                    progress_bar, run_duration, run_in_parts,
+                                    scenario_from_args, short_of_hold)
 
 DEFAULT_OUT = Path("runs") / "calibrate"
 
@@ -39,29 +39,34 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    if args.n < 1:
-        raise ScenarioError(f"--n {args.n}: allowed >= 1")
-    if args.duration is not None and not args.duration > 0:
-        raise ScenarioError(f"--duration {args.duration}: allowed > 0 s")
-    if args.max_batch is not None and args.max_batch < 1:
-        raise ScenarioError(f"--max-batch {args.max_batch}: allowed >= 1")
+    check_number("--n", args.n, lo=1, hi=10_000_000, integer=True)
+    check_number("--seed", args.seed, lo=0, hi=2**63 - 1, integer=True)
+    check_max_batch(args)
     from diffcapture.calibration import run_calibration, sample_design
-    from diffcapture.reports.calibration import write_calibration_outputs
+    from diffcapture.plots.calibration import FIGURES
+    from diffcapture.reports.calibration import OUTPUT_FILES, write_calibration_outputs
 
     scenario = scenario_from_args(args)
+    duration = run_duration(args, scenario)
+    out = out_folder(args, list(OUTPUT_FILES) + ([] if args.no_figures else list(FIGURES)))
+    not_judged = ("hold",) if short_of_hold(scenario, duration) else ()
+    if not_judged:
+        print(f"requirement 5 (hold) not judged: {duration:g} s is shorter than the "
+              f"hold time {scenario.requirements.hold_time:g} s")
     design = sample_design(args.n, args.seed)
-    out = Path(args.out)
     cache = chunk_cache(args, out)
     res = run_in_parts(args, lambda part: run_calibration(
-        scenario, design, duration=args.duration, max_batch=args.max_batch,
+        scenario, design, duration=duration, max_batch=args.max_batch,
         cache_dir=cache, progress=progress_bar(args, "calibrate"), part=part,
-        table2=not args.narrative_only))
+        table2=not args.narrative_only, not_judged=not_judged))
     if res is None:
         return 0
     summary = write_calibration_outputs(res, scenario, out)
     if not args.no_figures:
         from diffcapture.plots.calibration import plot_calibration
+        from diffcapture.reports.common import record_files
 
+        record_files([out / name for name in FIGURES])
         plot_calibration(res, out)
     c = summary["chosen"]
     print(f"{summary['combinations']} combinations x {summary['elements'] // summary['combinations']}"

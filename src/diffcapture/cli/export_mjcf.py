@@ -11,6 +11,8 @@ def register(sub) -> None:
                        description="Writes the model that every job simulates as an MJCF "
                                    "file that C MuJoCo opens.")
     p.add_argument("path", help="output .xml file (required)")
+    p.add_argument("--force", action="store_true",
+                   help="replace the file if it exists (default: refuse)")
     add_scenario_arguments(p)
     p.set_defaults(func=run)
 
@@ -20,9 +22,11 @@ def run(args) -> int:
     from diffcapture.outputs import check_output_file
 
     scenario = scenario_from_args(args)
-    check_output_file(args.path, "export-mjcf")
+    check_output_file(args.path, "export-mjcf", force=args.force)
     try:
         export_mjcf(scenario, args.path)
+    except ScenarioError:  # refused by name already
+        raise
     except ValueError as err:  # MuJoCo's compiler refusing a value validation let through
         raise ScenarioError(f"MuJoCo cannot compile the scenario's model: {err}") from None
     print(f"wrote {args.path}")

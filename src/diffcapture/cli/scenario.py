@@ -13,6 +13,8 @@ def register(sub) -> None:
                     "--scenario reads back unchanged: every key, each with a comment "
                     "giving its unit, its meaning and where its default comes from.")
     p.add_argument("--write", metavar="FILE", help="write it to FILE instead of stdout (default: stdout)")
+    p.add_argument("--force", action="store_true",
+                   help="replace the file if it exists (default: refuse)")
     add_scenario_arguments(p)
     p.set_defaults(func=run)
 
@@ -24,7 +26,7 @@ def run(args) -> int:
 
     text = scenario_to_toml(scenario_from_args(args))
     if args.write:
-        check_output_file(args.write, "--write")
+        check_output_file(args.write, "--write", force=args.force)
         write_text_file(args.write, text, record=False)
         print(f"wrote {args.write}")
     else:

@@ -83,9 +83,10 @@ def plot_binned(res: CalibrationResult, path: Path, bins: int = 5) -> Path:
     return path
 
 
+FIGURES = ("pareto.png", "sensitivity.png", "binned_means.png")
+
+
 def plot_calibration(res: CalibrationResult, out: str | Path) -> list[Path]:
-    """pareto.png, sensitivity.png and binned_means.png in out."""
-    out = Path(out)
-    return [plot_pareto(res, out / "pareto.png"),
-            plot_sensitivity(res, out / "sensitivity.png"),
-            plot_binned(res, out / "binned_means.png")]
+    """FIGURES in out."""
+    pareto, sens, binned = (Path(out) / name for name in FIGURES)
+    return [plot_pareto(res, pareto), plot_sensitivity(res, sens), plot_binned(res, binned)]

@@ -93,6 +93,11 @@ def markdown(res: CalibrationResult, chosen: int, sens: dict, top: int = 20) -> 
     return "\n".join(lines) + "\n"
 
 
+# What write_calibration_outputs writes (besides the figures).
+OUTPUT_FILES = ("calibration.csv", "calibration.md", "sensitivity.csv", "chosen.toml",
+                "summary.json")
+
+
 def write_calibration_outputs(res: CalibrationResult, scenario: Scenario,
                               out_dir: str | Path) -> dict[str, Any]:
     """Writes every output into out_dir; returns the summary (also summary.json)."""
