@@ -431,8 +431,9 @@ def test_command_writes_every_file(tmp_path, mc):
     assert stats["not_judged"] == ["hold"] and "hold" not in stats["failure_rates"]
     table = [dict(zip(header, r.split(","))) for r in rows[1:]]
     others = [r for r in REQUIREMENTS if r != "hold"]
-    expected = [all(row[f"{r}_met"] == "True" for r in others) for row in table]
-    assert [row["passed"] == "True" for row in table] == expected
+    assert {row["passed"] for row in table} <= {"true", "false"}
+    expected = [all(row[f"{r}_met"] == "true" for r in others) for row in table]
+    assert [row["passed"] == "true" for row in table] == expected
     assert stats["success"]["k"] == sum(expected)
 
 
