@@ -8,8 +8,9 @@ from pathlib import Path
 
 from diffcapture.cli.common import (add_batch_arguments, add_scenario_arguments,
                                     check_max_batch, check_number, chunk_cache, out_folder,
-                                    progress_bar, run_duration, run_in_parts,
-                                    scenario_from_args, short_of_hold)
+                                    not_judged, progress_bar, run_duration,
+                                    run_in_parts, say_hold_not_judged,
+                                    scenario_from_args)
 
 DEFAULT_OUT = Path("runs") / "calibrate"
 
@@ -49,16 +50,14 @@ def run(args) -> int:
     scenario = scenario_from_args(args)
     duration = run_duration(args, scenario)
     out = out_folder(args, list(OUTPUT_FILES) + ([] if args.no_figures else list(FIGURES)))
-    not_judged = ("hold",) if short_of_hold(scenario, duration) else ()
-    if not_judged:
-        print(f"requirement 5 (hold) not judged: {duration:g} s is shorter than the "
-              f"hold time {scenario.requirements.hold_time:g} s")
+    unjudged = not_judged(scenario, duration)
+    say_hold_not_judged(scenario, duration)
     design = sample_design(args.n, args.seed)
     cache = chunk_cache(args, out)
     res = run_in_parts(args, lambda part: run_calibration(
         scenario, design, duration=duration, max_batch=args.max_batch,
         cache_dir=cache, progress=progress_bar(args, "calibrate"), part=part,
-        table2=not args.narrative_only, not_judged=not_judged))
+        table2=not args.narrative_only, not_judged=unjudged))
     if res is None:
         return 0
     summary = write_calibration_outputs(res, scenario, out)

@@ -116,6 +116,19 @@ def short_of_hold(scenario, duration: float) -> bool:
     return duration < scenario.requirements.hold_time
 
 
+def not_judged(scenario, duration: float) -> tuple[str, ...]:
+    """The requirements a run of `duration` leaves unjudged: the hold, for a run shorter
+    than the hold time (which run_duration lets through only with --allow-short)."""
+    return ("hold",) if short_of_hold(scenario, duration) else ()
+
+
+def say_hold_not_judged(scenario, duration: float) -> None:
+    """The line each job prints when the hold is not judged."""
+    if short_of_hold(scenario, duration):
+        print(f"requirement 5 (hold) not judged: {duration:g} s is shorter than the "
+              f"hold time {scenario.requirements.hold_time:g} s")
+
+
 def out_folder(args, names) -> Path:
     """--out checked before any work: a folder (or one that can be created), and none of
     `names` a file the tool did not write there, unless --force."""

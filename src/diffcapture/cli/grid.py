@@ -7,7 +7,8 @@ from __future__ import annotations
 from diffcapture.cli.common import (DEFAULT_GRID_DIR, add_batch_arguments,
                                     add_scenario_arguments, check_max_batch, chunk_cache,
                                     out_folder, progress_bar, run_duration, run_in_parts,
-                                    scenario_from_args, short_of_hold)
+                                    say_hold_not_judged, scenario_from_args,
+                                    short_of_hold)
 
 GRID_FILES = ("grid.csv", "grid.md", "best.toml", "summary.json")
 
@@ -46,8 +47,7 @@ def run(args) -> int:
         return 0
     if short_of_hold(scenario, duration):
         res.evaluation = without_judging(res.evaluation, ("hold",))
-        print(f"requirement 5 (hold) not judged: {duration:g} s is shorter than the "
-              f"hold time {scenario.requirements.hold_time:g} s")
+    say_hold_not_judged(scenario, duration)
     summary = write_grid_outputs(res, scenario, out)
     print(f"{summary['n_passed']} of {summary['n_sets']} gain sets met every requirement "
           f"({summary['n_diverged']} diverged); {res.wall_s:.1f} s wall")

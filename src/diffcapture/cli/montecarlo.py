@@ -10,7 +10,8 @@ from pathlib import Path
 
 from diffcapture.cli.common import (add_batch_arguments, add_scenario_arguments,
                                     check_max_batch, check_number, chunk_cache, out_folder,
-                                    run_duration, scenario_from_args, short_of_hold)
+                                    not_judged, run_duration, say_hold_not_judged,
+                                    scenario_from_args)
 from diffcapture.errors import ScenarioError
 
 DEFAULT_OUT = "runs/montecarlo"
@@ -88,13 +89,10 @@ def run(args) -> int:
           f"{device.platform} ({device.device_kind})", file=sys.stderr, flush=True)
     progress = None if args.quiet else ProgressBar("montecarlo")
     t0 = time.perf_counter()
-    not_judged = ("hold",) if short_of_hold(scenario, duration) else ()
     result = run_montecarlo(scenario, samples, gain_sets, duration=duration,
                             max_batch=args.max_batch, cache_dir=chunk_cache(args, out),
-                            progress=progress, not_judged=not_judged)
-    if not_judged:
-        print(f"requirement 5 (hold) not judged: {duration:g} s is shorter than the "
-              f"hold time {scenario.requirements.hold_time:g} s")
+                            progress=progress, not_judged=not_judged(scenario, duration))
+    say_hold_not_judged(scenario, duration)
     timings = {"run_s": time.perf_counter() - t0,
                "computed_chunks": len(result.run.computed_chunks),
                "n_chunks": result.run.layout.n_chunks}

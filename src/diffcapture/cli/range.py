@@ -10,8 +10,8 @@ from diffcapture.cli.common import (DEFAULT_GRID_DIR, DEFAULT_RANGE_DIR, GRID_BE
                                     MAX_BATCH_LIMIT, add_batch_arguments,
                                     add_scenario_arguments, check_max_batch, check_number,
                                     chunk_cache, duration_words, out_folder, progress_bar,
-                                    run_duration, run_in_parts, scenario_from_args,
-                                    short_of_hold)
+                                    run_duration, run_in_parts, say_hold_not_judged,
+                                    scenario_from_args, short_of_hold)
 
 RANGE_FILES = ("table3.csv", "table3.md", "table3_summary.json")
 MAP_FILES = ("map.csv", "map.md", "map_summary.json", "map_verdict.png", "map_margin.png")
@@ -97,8 +97,7 @@ def run(args) -> int:
         return 0
     if short:
         res.evaluation = without_judging(res.evaluation, ("hold",))
-        print(f"requirement 5 (hold) not judged: {duration:g} s is shorter than the "
-              f"hold time {scenario.requirements.hold_time:g} s")
+    say_hold_not_judged(scenario, duration)
     summary = write_applicability_outputs(res, scenario, out, stem="table3")
     for label, n in summary["n_passed"].items():
         print(f"{label}: {n} of {summary['n_states']} Table 3 cells pass (the impulse bound "
