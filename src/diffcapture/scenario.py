@@ -367,8 +367,10 @@ class Simulation:
       gathers, scatters and level-by-level passes, which make a GPU step a chain of
       about 120 kernels; equal to MJX's at float64 rounding. On one H200 a batch-1
       step takes 57 % of MJX's time, a batch of 65 536 a third, the Table 2 grid
-      45 % (docs/benchmarks.md); on a CPU it is no faster a step, slower to compile,
-      and 14 times slower for reverse-mode gradients. So use it for forward sweeps
+      45 % (2026-12-20; after the kernel-count work of 2026-12-21: 0.080 against
+      0.212 ms a batch-1 step, the grid 2.48 against 7.53 s, docs/benchmarks.md); on
+      a CPU it is no faster a step, slower to compile, and 14 times slower for
+      reverse-mode gradients. So use it for forward sweeps
       and forward-mode tuning on a GPU. It stays an option, not the default: MJX's
       stages are the reference the package's gradients go through and the better
       choice on a CPU. It refuses models it does not cover (MuJoCo's contacts,
@@ -378,8 +380,10 @@ class Simulation:
       rounding (the compiler may contract operations across unrolled steps). On a GPU
       at small batch each iteration of the time loop costs a fixed overhead (about 16 us
       for an empty step on one H200, docs/benchmarks.md), which unrolling divides; a
-      larger value compiles a longer program. 1 (default) until a GPU measurement says
-      otherwise.
+      larger value compiles a longer program. 1 (default): on one H200 (2026-12-24,
+      fused dynamics) 4 took the batch-1 step from 0.079 to 0.077 ms and the Table 2
+      grid from 2.48 to 2.34 s, for 2.7 times the grid's compile time (74 against 27 s)
+      and a forward-mode gradient that did not compile within 240 s.
     """
 
     dt: float = 2.0e-3

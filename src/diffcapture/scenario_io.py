@@ -294,7 +294,8 @@ FIELD_DOCS: dict[str, tuple[str, str, str]] = {
                             "faster for forward runs on a GPU [Simulation]"),
     "simulation.scan_unroll": ("periods", "controller periods a time-loop iteration "
                                "runs (same results; a compile-time choice)",
-                               "choice: 1 until a GPU measures more [Simulation]"),
+                               "choice: 1; 4 saved 2 % of a GPU step for 2.7x the compile "
+                               "time [Simulation]"),
     "requirements.max_contact_force": ("N", "requirement 1: final contact force at most",
                                        "paper, Section 4.1"),
     "requirements.distance_tolerance": ("m", "requirement 2: plate-target gap at most",
