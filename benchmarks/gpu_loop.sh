@@ -2,7 +2,7 @@
 # The time loop's cost on one GPU, for issue 18's batch-1 target: the fused rollout's
 # step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain and
 # with four controller periods an iteration (simulation.scan_unroll); with the faster of
-# the two, the Table 2 grid with the 10 x 10 map and the forward-mode gradient of the
+# the two (an unrolled loop only where it saves more than 10 %), the Table 2 grid with the 10 x 10 map and the forward-mode gradient of the
 # full 60 s capture (its primal shared, then once per tangent); then eight periods an
 # iteration, XLA's while loops captured in the CUDA graph as well, and two periods an
 # iteration; with the fastest of all five, the step profile (HLO, trace). An unrolled
@@ -33,7 +33,8 @@ wall=${WALL_S:-560}  # seconds since the script started, for `run` (gpu_env.sh)
 fused="--set simulation.dynamics=fused"
 tp="python3 $here/throughput.py --batches 1 --steps 1000 --repeats 3 $fused"
 # fastest VARIANT...: logs each variant's batch-1 step (and base's, period2's and
-# period4's where measured) and prints the fastest of VARIANT... (plain if none finished).
+# period4's where measured) and prints the fastest of VARIANT... (plain if none finished,
+# or if none beats plain by more than 10 %).
 fastest() {
   python3 - "$out" "$@" 2>> "$log" <<'PY'
 import glob, json, sys
@@ -52,7 +53,13 @@ with open(f"{out}/log.txt", "a") as log:
         print(f"batch-1 step, {v}: " + (f"{us[v]:.2f} us" if v in us else "no result"),
               file=log)
 chosen = {v: us[v] for v in variants if v in us}
-print(min(chosen, key=chosen.get) if chosen else "plain")
+best = min(chosen, key=chosen.get) if chosen else "plain"
+# Another loop form compiles for longer (an unroll of four: 2.7 times the grid's compile
+# time on an H200, and forward-mode gradients past 240 s), so it is chosen only where it
+# beats the plain loop by more than a tenth.
+if "plain" in chosen and chosen[best] > 0.9 * chosen["plain"]:
+    best = "plain"
+print(best)
 PY
 }
 # choose VARIANT: sets $best, and $extra_flags and $extra_set for the commands after it.

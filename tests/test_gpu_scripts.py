@@ -173,6 +173,19 @@ def test_loop_falls_back_to_plain_and_skips_the_base_without_one(tmp_path):
     assert any("--tag loop-graph" in line and "WHILE,CONDITIONAL" in line for line in bench)
 
 
+def test_loop_keeps_the_plain_loop_unless_another_form_saves_a_tenth(tmp_path):
+    # As on the H200 of 2026-12-24: four periods an iteration 2 % faster, which does not
+    # pay for their longer compilation; eight periods 10.8 % faster do, for the profile.
+    us = {"plain": 79.0, "unroll4": 77.4, "unroll8": 70.5, "graph": 78.0, "unroll2": 78.5}
+    bench, log = _run_loop(tmp_path, us)
+    assert log.count("fastest: plain") == 1 and log.count("fastest: unroll8") == 1
+    grid = [line for line in bench if "sweep_speed.py" in line][0]
+    gradients = [line for line in bench if "tune_speed.py" in line][:2]
+    assert all("scan_unroll" not in line for line in [grid, *gradients])
+    profile, = [line for line in bench if "profile_step.py" in line]
+    assert "simulation.scan_unroll=8" in profile
+
+
 def test_loop_chooses_the_graph_for_the_profile_when_it_is_fastest(tmp_path):
     us = {"plain": 120, "unroll4": 105, "graph": 95, "unroll2": 112}
     bench, log = _run_loop(tmp_path, us)
