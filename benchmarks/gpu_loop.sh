@@ -2,8 +2,9 @@
 # The time loop's cost on one GPU, for issue 18's batch-1 target: the fused rollout's
 # step at batch 1 (numpy + C MuJoCo baseline in the first file) with the scan plain and
 # with four controller periods an iteration (simulation.scan_unroll); with the faster of
-# the two (an unrolled loop only where it saves more than 10 %), the Table 2 grid with the 10 x 10 map and the forward-mode gradient of the
-# full 60 s capture (its primal shared, then once per tangent); then eight periods an
+# the two (an unrolled loop only where it saves more than 10 %), the Table 2 grid with
+# the 10 x 10 map and the forward-mode gradient of the full 60 s capture (its primal
+# shared, then once per tangent); then eight periods an
 # iteration, XLA's while loops captured in the CUDA graph as well, and two periods an
 # iteration; with the fastest of all five, the step profile (HLO, trace). An unrolled
 # iteration compiles for about as many times longer as it runs periods (2.8 times for
