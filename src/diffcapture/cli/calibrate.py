@@ -47,7 +47,7 @@ def run(args) -> int:
     from diffcapture.plots.calibration import FIGURES
     from diffcapture.reports.calibration import OUTPUT_FILES, write_calibration_outputs
 
-    scenario = scenario_from_args(args)
+    scenario = scenario_from_args(args, dynamics_hint=True)
     duration = run_duration(args, scenario)
     out = out_folder(args, list(OUTPUT_FILES) + ([] if args.no_figures else list(FIGURES)))
     unjudged = not_judged(scenario, duration)

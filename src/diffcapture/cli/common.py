@@ -57,21 +57,45 @@ def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
                         "applied after --scenario, repeatable (default: none)")
 
 
-def scenario_from_args(args, *, face_notes: bool = True):
+def scenario_from_args(args, *, face_notes: bool = True, dynamics_hint: bool = False):
     """The scenario of --scenario (or the defaults) with every --set applied in order.
     With `face_notes`, a plate that misses the target's face is noted on stderr
-    (`mjcf.plate_face_notes`; off for jobs that would import MuJoCo for nothing else)."""
+    (`mjcf.plate_face_notes`; off for jobs that would import MuJoCo for nothing else);
+    with `dynamics_hint` (jobs of forward rollouts or forward-mode gradients), so is the
+    faster dynamics a GPU could use (`fused_dynamics_hint`)."""
     from diffcapture.scenario import Scenario
     from diffcapture.scenario_io import apply_overrides, load_scenario
 
     s = load_scenario(args.scenario) if getattr(args, "scenario", None) else Scenario()
     s = apply_overrides(s, getattr(args, "overrides", []))
+    notes = []
     if face_notes:
         from diffcapture.mjcf import plate_face_notes
 
-        for note in plate_face_notes(s):
-            print(f"note: {note}", file=sys.stderr)
+        notes += plate_face_notes(s)
+    if dynamics_hint:
+        import jax
+
+        hint = fused_dynamics_hint(s, jax.default_backend())
+        notes += [hint] if hint else []
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
     return s
+
+
+def fused_dynamics_hint(scenario, backend: str) -> str | None:
+    """On a GPU, with MJX's stages (the default) and a model the fused dynamics covers,
+    the line that says what `simulation.dynamics = "fused"` would save; else None. The
+    two compute the same dynamics (to float64 rounding), but MJX's GPU step is a chain of
+    about 120 small kernels, so forward runs and forward-mode gradients take 2.5-3 times
+    as long (one H200, 2026-12-24, docs/benchmarks.md). Not the default, since MJX's stages
+    are the reference the package's gradients go through and are faster on a CPU."""
+    if backend != "gpu" or scenario.simulation.dynamics != "mjx" or \
+            scenario.contact.law != "penalty":
+        return None
+    return ("on a GPU, --set simulation.dynamics='\"fused\"' computes the same dynamics "
+            "about 2.5-3 times faster for forward runs and forward-mode gradients "
+            "(docs/benchmarks.md)")
 
 
 def floats(text: str) -> list[float]:

@@ -34,7 +34,7 @@ def run(args) -> int:
     from diffcapture.reports.sweeps import write_grid_outputs
     from diffcapture.sweep import run_grid
 
-    scenario = scenario_from_args(args)
+    scenario = scenario_from_args(args, dynamics_hint=True)
     grid = load_grid(args.grid, scenario) if args.grid else table2_grid(scenario)
     duration = run_duration(args, scenario)
     check_max_batch(args)

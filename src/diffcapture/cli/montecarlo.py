@@ -73,7 +73,7 @@ def run(args) -> int:
                                                 write_montecarlo_outputs)
 
     t_start = time.perf_counter()
-    scenario = scenario_from_args(args)
+    scenario = scenario_from_args(args, dynamics_hint=True)
     duration = run_duration(args, scenario)
     check_number("-n", args.samples, lo=1, hi=10_000_000, integer=True)
     check_number("--worst", args.worst, lo=0, hi=1000, integer=True)

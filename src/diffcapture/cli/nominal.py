@@ -100,7 +100,7 @@ def run(args) -> int:
     from diffcapture.reports.nominal import format_table, output_names, write_outputs
 
     t_start = time.perf_counter()
-    s = scenario_from_args(args)
+    s = scenario_from_args(args, dynamics_hint=True)
     if args.contact is not None:
         s = s.replace(contact=replace(s.contact, law=args.contact))
     tables = gain_tables(args, s)

@@ -71,7 +71,7 @@ def run(args) -> int:
 
     from diffcapture.evaluation import without_judging
 
-    scenario = scenario_from_args(args)
+    scenario = scenario_from_args(args, dynamics_hint=True)
     sets = _gain_sets(args, scenario)
     duration = run_duration(args, scenario)
     check_max_batch(args)

@@ -149,7 +149,7 @@ def run(args) -> int:
     from diffcapture.reports.tuning import write_tune_outputs
     from diffcapture.tune import Tuner, parse_start, perturbed_starts
 
-    scenario = scenario_from_args(args)
+    scenario = scenario_from_args(args, dynamics_hint=args.gradient == "forward")
     check_number("--iterations", args.iterations, lo=1, hi=1_000_000, integer=True)
     if args.starts is not None:
         check_number("--starts", args.starts, lo=1, hi=100_000, integer=True)
