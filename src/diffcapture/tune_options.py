@@ -44,7 +44,10 @@ class TuneOptions:
       once beside the tangents (the least arithmetic: the CPU, large batches);
       "per_direction" computes it once per tangent, in the tangents' batch, so that the
       compiler fuses each operation with its tangent: fewer kernels a step where a GPU
-      is latency-bound (`objective.forward_value_and_grad`, docs/benchmarks.md).
+      is latency-bound (`objective.forward_value_and_grad`, docs/benchmarks.md). Measured
+      for the 60 s capture's 6 gains with the fused dynamics: 4.56 against 4.92 s on
+      one H200 (101 MB of device memory at the peak against 0.14 MB), and five times
+      slower on a 2-core CPU; hence "shared" by default.
     """
 
     iterations: int = 40
