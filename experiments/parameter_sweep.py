@@ -10,6 +10,10 @@ margins and the fraction of Table 3 cells that pass.
         --values 700,1400,2721,5400,11000 --out runs/target_mass
     python experiments/parameter_sweep.py --parameter spring.stiffness \
         --values 3e3,1e4,3e4,1e5,3e5 --gains runs/grid/best.toml
+
+--gains takes a grid row (one set for both arms, whose gains --parameter may then sweep)
+or a per-arm file such as `robust_tuning.py` writes (its gains then stay fixed, so
+--parameter must name a physical parameter). Bad input ends with one line naming it.
 """
 
 from __future__ import annotations
@@ -17,16 +21,45 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from diffcapture import (REQUIREMENTS, Scenario, evaluate, gains_batch, min_margin,
-                         parse_override, run_batch, scenario_from_dict, scenario_gains,
-                         scenario_with_gains, table3_layout, target_states)
+from diffcapture import (REQUIREMENTS, Scenario, ScenarioError, evaluate, gains_batch,
+                         load_gains_row, min_margin, parse_override, run_batch,
+                         scenario_from_dict, scenario_gains, scenario_with_gains,
+                         table3_layout, target_states)
+
+GAIN_SECTIONS = ("impedance.", "base_pd.")
 
 
-def main() -> None:
+def main() -> int:
+    try:
+        sweep()
+    except ScenarioError as e:  # bad input: one line naming it, not a traceback
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def fixed_per_arm_gains(path: str | None, parameter: str, base: Scenario) -> dict | None:
+    """The gains file's row when it holds per-arm values (kept fixed over the sweep),
+    None for a shared-arm file or none; a per-arm file with a gain as --parameter is
+    refused, since the sweep could not vary that gain for both arms at once."""
+    if path is None:
+        return None
+    row = load_gains_row(path, base, per_arm=True)
+    if not any(isinstance(v, list) for v in row.values()):
+        return None
+    if parameter.startswith(GAIN_SECTIONS):
+        raise ScenarioError(f"--parameter {parameter}: a gain cannot be swept with the "
+                            f"per-arm gains file {path}; allowed a physical parameter "
+                            "(for example target.mass), or a shared-arm gains file")
+    return row
+
+
+def sweep() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--parameter", default="target.mass", help="section.key of the scenario")
     p.add_argument("--values", default="700,1400,2721,5400,11000",
@@ -38,7 +71,8 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     base = Scenario()
-    if args.gains:
+    per_arm_row = fixed_per_arm_gains(args.gains, args.parameter, base)
+    if args.gains and per_arm_row is None:
         base = scenario_with_gains(args.gains, base)
     tm = base.target_motion
     # Element 0 is the nominal case, then Table 3's 30 cells: one batch per value.
@@ -50,7 +84,8 @@ def main() -> None:
     for text in args.values.split(","):
         s = scenario_from_dict(parse_override(f"{args.parameter}={text.strip()}"), base)
         value = float(text)
-        gains = gains_batch([scenario_gains(s)] * len(d), s.arms.n_arms)
+        row = per_arm_row if per_arm_row is not None else scenario_gains(s)
+        gains = gains_batch([row] * len(d), s.arms.n_arms)
         run = run_batch(s, gains, target_states(d, sp, r), duration=args.duration,
                         cache_dir=out / "chunks")
         ev = evaluate(run.result, s)
@@ -101,4 +136,4 @@ def plot(rows, parameter: str, path: Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
