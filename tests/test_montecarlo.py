@@ -425,12 +425,16 @@ def test_command_writes_every_file(tmp_path, mc):
     assert len(list((out / "worst" / "scenario").glob("rank1_sample*.toml"))) == 1
     for name in ("README.md", "spec.toml", "histograms.png", "success_vs_parameters.png"):
         assert (out / name).stat().st_size > 0, name
-    # --allow-short: the hold is not judged, so a sample passes on the other requirements
-    # alone (as in grid, range and nominal), and no hold failure rate is reported.
+    # --allow-short: the hold is not judged, nor are the actuators (not limited here), so
+    # a sample passes on the other requirements alone (as in grid, range and nominal),
+    # and neither has a failure rate.
     stats = summary["gain_sets"]["scenario"]
-    assert stats["not_judged"] == ["hold"] and "hold" not in stats["failure_rates"]
+    assert stats["not_judged"] == ["hold", "actuators"]
+    assert "hold" not in stats["failure_rates"] and "actuators" not in stats["failure_rates"]
     table = [dict(zip(header, r.split(","))) for r in rows[1:]]
-    others = [r for r in REQUIREMENTS if r != "hold"]
+    assert all(row[f"{r}_met"] == "not judged" and row[f"{r}_margin"] == "nan"
+               for row in table for r in ("hold", "actuators"))
+    others = [r for r in REQUIREMENTS if r not in ("hold", "actuators")]
     assert {row["passed"] for row in table} <= {"true", "false"}
     expected = [all(row[f"{r}_met"] == "true" for r in others) for row in table]
     assert [row["passed"] == "true" for row in table] == expected

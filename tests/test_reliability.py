@@ -453,8 +453,11 @@ def test_short_run_reports_the_hold_as_not_judged(reference):
     assert all(r.split(",")[col] == "not judged" for r in lines[1:])
     assert "diverged_at" in header
     summary = json.loads((reference / "summary.json").read_text())
-    assert summary["not_judged"] == ["hold"]
-    assert "Not judged: 5 hold" in (reference / "grid.md").read_text()
+    # the actuators are not limited in this scenario: requirement 6 is not judged either
+    assert summary["not_judged"] == ["hold", "actuators"]
+    note = (reference / "grid.md").read_text()
+    assert "Not judged: 5 hold (the run is shorter than requirements.hold_time); " \
+           "6 actuators (actuators.limits or requirements.judge_actuators is off)" in note
 
 
 _KILL_AFTER_FIRST_CHUNK = """

@@ -181,8 +181,13 @@ def short_of_hold(scenario, duration: float) -> bool:
 
 def not_judged(scenario, duration: float) -> tuple[str, ...]:
     """The requirements a run of `duration` leaves unjudged: the hold, for a run shorter
-    than the hold time (which run_duration lets through only with --allow-short)."""
-    return ("hold",) if short_of_hold(scenario, duration) else ()
+    than the hold time (which run_duration lets through only with --allow-short), and
+    the actuators, when they are not limited or requirement 6 is switched off
+    (`requirements.actuators_judged`; their margin would read +inf)."""
+    from diffcapture.requirements import actuators_judged
+
+    return ((("hold",) if short_of_hold(scenario, duration) else ())
+            + (() if actuators_judged(scenario) else ("actuators",)))
 
 
 def say_hold_not_judged(scenario, duration: float) -> None:

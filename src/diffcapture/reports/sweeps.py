@@ -32,7 +32,8 @@ ROW_UNITS = {**GAIN_UNITS, "direction_deg": "deg", "speed_cm_s": "cm/s",
              "target_vy_end_cm_s": "cm/s (inertial y, along the plates' faces at t = 0)",
              "target_rate_end_deg_s": "deg/s",
              "contact_lost_arm*_s": "s", "*_margin": "fraction of the requirement's threshold (hold: of hold_time); "
-                         "> 0 met, < 0 violated",
+                         "> 0 met, < 0 violated; NaN, with *_met 'not judged', for a "
+                         "requirement the run does not judge (summary.json's not_judged)",
              "min_margin": "the smallest *_margin of the row",
              "duration_s": "s", "wall_s": "s"}
 
@@ -81,12 +82,19 @@ def _failed(ev: Evaluation, i: int) -> str:
                     if k not in ev.not_judged and not ev.met[k][i])
 
 
+# Why a requirement can be left unjudged (cli.common.not_judged).
+_NOT_JUDGED_BECAUSE = {
+    "hold": "the run is shorter than requirements.hold_time",
+    "actuators": "actuators.limits or requirements.judge_actuators is off",
+}
+
+
 def _not_judged_note(ev: Evaluation) -> list[str]:
     if not ev.not_judged:
         return []
-    names = ", ".join(f"{_REQ_NUMBER[k]} {k}" for k in ev.not_judged)
-    return ["", f"Not judged: {names} (the run is shorter than requirements.hold_time); "
-                "a pass here means every other requirement is met."]
+    names = "; ".join(f"{_REQ_NUMBER[k]} {k} ({_NOT_JUDGED_BECAUSE.get(k, 'asked for')})"
+                      for k in ev.not_judged)
+    return ["", f"Not judged: {names}; a pass here means every other requirement is met."]
 
 
 def grid_markdown(res: GridResult, scenario_note: str = "") -> str:
