@@ -191,6 +191,8 @@ def test_summary_records_verdicts_costs_scenario_and_run(run, scenario):
         if name == "actuators":  # limits off by default: requirement 6 is not judged
             assert req["margin"] is None and req["value"] == "not judged"
             assert req["met"] is None
+            line = next(t for t in stdout.splitlines() if t.startswith("actuators"))
+            assert line.split()[-3:] == ["-", "not", "judged"]  # no margin printed
             continue
         assert name in stdout and math.isfinite(req["margin"])
         if name == "hold":  # DURATION is shorter than the hold time (--allow-short)

@@ -40,9 +40,10 @@ def format_table(rows: list[dict[str, Any]], ev: Evaluation, i: int = 0) -> str:
     head = (f"{'requirement':<{w[0]}}  {'value':<{w[1]}}  {'threshold':<{w[2]}}  "
             f"{'margin':>7}  met")
     lines = [head, "-" * len(head)]
-    for r in rows:
+    for r in rows:  # an unjudged requirement's margin means nothing: a dash
+        margin = f"{r['margin']:+7.3f}" if r["met"] is not None else f"{'-':>7}"
         lines.append(f"{r['requirement']:<{w[0]}}  {r['value']:<{w[1]}}  "
-                     f"{r['threshold']:<{w[2]}}  {r['margin']:+7.3f}  "
+                     f"{r['threshold']:<{w[2]}}  {margin}  "
                      f"{'not judged' if r['met'] is None else 'yes' if r['met'] else 'NO'}")
     verdict = "all requirements met" if ev.passed[i] else "requirements NOT all met"
     if ev.diverged[i]:
