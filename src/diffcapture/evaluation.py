@@ -46,17 +46,23 @@ class Evaluation:
     # speed, this says which way it points).
     target_end: np.ndarray | None = None
 
+    def requirement_cells(self, i: int) -> dict:
+        """Element i's `<requirement>_met` and `<requirement>_margin` for a table: "not
+        judged" and NaN for a requirement in `not_judged`."""
+        cells = {}
+        for name in REQUIREMENTS:
+            judged = name not in self.not_judged
+            cells[f"{name}_met"] = bool(self.met[name][i]) if judged else "not judged"
+            cells[f"{name}_margin"] = float(self.margins[name][i]) if judged else np.nan
+        return cells
+
     def rows(self) -> list[dict]:
         """One flat dict per element: each requirement's pass and margin, the verdict,
         hold time, contact-loss times, each Eq. 16 term and J, and the target's final
         velocity components."""
         out = []
         for i in range(len(self.passed)):
-            row = {}
-            for name in REQUIREMENTS:
-                judged = name not in self.not_judged
-                row[f"{name}_met"] = bool(self.met[name][i]) if judged else "not judged"
-                row[f"{name}_margin"] = float(self.margins[name][i]) if judged else np.nan
+            row = self.requirement_cells(i)
             row["passed"] = bool(self.passed[i])
             row["diverged"] = bool(self.diverged[i])
             row["diverged_at"] = (float(self.diverged_at[i]) if self.diverged_at is not None

@@ -34,10 +34,7 @@ def samples_rows(result: MonteCarloResult) -> list[dict[str, Any]]:
             tag = "" if len(result.names) == 1 else f"{name}:"
             row[f"{tag}passed"] = bool(ev.passed[i])
             row[f"{tag}diverged"] = bool(ev.diverged[i])
-            for r in REQUIREMENTS:  # as Evaluation.rows: unjudged ones say so
-                judged = r not in ev.not_judged
-                row[f"{tag}{r}_met"] = bool(ev.met[r][i]) if judged else "not judged"
-                row[f"{tag}{r}_margin"] = float(ev.margins[r][i]) if judged else float("nan")
+            row.update({f"{tag}{k}": v for k, v in ev.requirement_cells(i).items()})
             row[f"{tag}min_margin"] = float(min_margin(ev)[i])
             row[f"{tag}J"] = float(ev.J[i])
         rows.append(row)
