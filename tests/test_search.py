@@ -955,7 +955,8 @@ def test_fitness_ranks_keep_the_float64_order_that_float32_ties():
     """One failed state with CVaRs of 1.0e6 and 1.1e6: the cells objectives differ in
     float64 but round to one float32 value, so CMA-ES is told their ranks instead; a
     non-finite loss ranks last, ties keep their order."""
-    from diffcapture.search import cells_objective, fitness_ranks
+    from diffcapture.cmaes import fitness_ranks
+    from diffcapture.search import cells_objective
 
     tied = cells_objective(np.array([1.1e6, 1.0e6]), np.array([1, 1]))
     assert tied[0] > tied[1] and np.float32(tied[0]) == np.float32(tied[1])

@@ -81,9 +81,13 @@ _PUBLIC = {
     "CHOICES": "calibration", "sample_design": "calibration",
     "run_calibration": "calibration", "CalibrationResult": "calibration",
     "scenario_design": "calibration", "pareto_front": "calibration_analysis",
+    "design_from_unit": "calibration", "unit_from_design": "calibration",
+    "scenario_of_design": "calibration", "UnitCMAES": "cmaes", "fitness_ranks": "cmaes",
+    "run_generation": "calibration_search", "CALIBRATION_OBJECTIVES": "calibration_search",
     "chosen_point": "calibration_analysis", "sensitivity": "calibration_analysis",
     "write_calibration_outputs": "reports.calibration",
     "plot_calibration": "plots.calibration",
+    "plot_calibration_search": "plots.calibration",
 }
 
 __all__ = sorted(_PUBLIC)

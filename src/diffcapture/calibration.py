@@ -92,7 +92,17 @@ def latin_hypercube(n: int, dims: int, seed: int) -> np.ndarray:
 
 def sample_design(n: int, seed: int = 0, choices=CHOICES) -> dict[str, np.ndarray]:
     """n combinations of the choices (a Latin hypercube), by name, in their units."""
-    u = latin_hypercube(n, len(choices), seed)
+    return design_from_unit(latin_hypercube(n, len(choices), seed), choices)
+
+
+def design_from_unit(u: np.ndarray, choices=CHOICES) -> dict[str, np.ndarray]:
+    """The combinations at points u (n, len(choices)) of the unit cube, by name, in
+    their units: linear or logarithmic between each choice's bounds, or for an integer
+    choice one of its values per equal slice of [0, 1]."""
+    u = np.atleast_2d(np.asarray(u, float))
+    if u.shape[1] != len(choices):
+        raise ScenarioError(f"calibration design: points have {u.shape[1]} coordinates, "
+                            f"allowed {len(choices)} (one per choice)")
     out = {}
     for j, c in enumerate(choices):
         if c.scale == "lin":
@@ -105,6 +115,21 @@ def sample_design(n: int, seed: int = 0, choices=CHOICES) -> dict[str, np.ndarra
         else:
             raise ScenarioError(f"choice {c.name}: scale {c.scale!r}: allowed lin, log, int")
     return out
+
+
+def unit_from_design(design: dict[str, np.ndarray], choices=CHOICES) -> np.ndarray:
+    """The inverse of `design_from_unit` (n, len(choices)), clipped to the cube (an
+    integer value maps to the middle of its slice)."""
+    cols = []
+    for c in choices:
+        v = np.asarray(design[c.name], float)
+        if c.scale == "lin":
+            cols.append((v - c.low) / (c.high - c.low))
+        elif c.scale == "log":
+            cols.append(np.log(v / c.low) / math.log(c.high / c.low))
+        else:
+            cols.append((v - c.low + 0.5) / (c.high - c.low + 1))
+    return np.clip(np.stack(cols, -1), 0.0, 1.0)
 
 
 def arm_pose(s: Scenario, lever_arm, mount_y, elbow_deg) -> tuple[np.ndarray, np.ndarray]:
@@ -330,7 +355,11 @@ def repeat_physics(physics: Physics, m: int) -> Physics:
 
 def scenario_of(s: Scenario, res: CalibrationResult, i: int) -> Scenario:
     """The scenario of combination i (its physics and base PD as the scenario's own)."""
-    one = {k: v[i:i + 1] for k, v in res.design.items()}
+    return scenario_of_design(s, {k: v[i:i + 1] for k, v in res.design.items()})
+
+
+def scenario_of_design(s: Scenario, one: dict[str, np.ndarray]) -> Scenario:
+    """The scenario of a one-combination design (each choice an array of length 1)."""
     p = physics_element(design_physics(s, one), 0)
     pd = {k: float(v[0]) for k, v in design_base_pd(one).items()}
     out = scenario_with_physics(s, p)

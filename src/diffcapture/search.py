@@ -28,10 +28,10 @@ import numpy as np
 
 from diffcapture.actuation import SATURATIONS
 from diffcapture.batch import run_batch
+from diffcapture.cmaes import UnitCMAES
 from diffcapture.conditions import TargetInitialState, target_states
 from diffcapture.control import Gains, make_gains
 from diffcapture.cost import cost_eq15
-from diffcapture.errors import ScenarioError
 from diffcapture.evaluation import evaluate
 from diffcapture.objective import GainSpace, cvar, judged_margins, requirement_penalty
 from diffcapture.scenario import Scenario
@@ -221,84 +221,36 @@ def random_search(evaluate: PopulationEvaluator, budget_s: float, population: in
     return run_to_budget(step, budget_s, trace, **kw)
 
 
-def fitness_ranks(losses: np.ndarray) -> np.ndarray:
-    """0 for the lowest loss, n - 1 for the highest (ties by position, non-finite last),
-    computed in float64. Why: the "cells" objective puts a squashed CVaR v / (1 + v)
-    behind the count, and for a large CVaR its steps are below float32's spacing (1.2e-7
-    just below 2: one failed state with a CVaR of 1.0e6 or of 1.1e6 rounds to the same
-    float32), so float32 fitness would tie sets that float64 tells apart; small integers
-    are exact in float32."""
-    v = np.asarray(losses, np.float64)
-    order = np.argsort(np.where(np.isfinite(v), v, np.inf), kind="stable")
-    ranks = np.empty(len(v), np.float64)
-    ranks[order] = np.arange(len(v))
-    return ranks
-
-
-class CMAES:
-    """evosax's CMA-ES in a space's box (`box`, a `gain_box`) scaled to [0, 1]^P, started
-    at its centre, or at `start` (flat log gains (P,), `start_params`: a warm start from
-    a set one has), with step `sigma` in those box units; candidates are clipped to the
-    box before evaluation. `ask(with_start=True)` puts the start itself in place of the
-    first candidate (mean injection), so that a warm-started search evaluates the set it
-    began from. Needs the optional `evosax` package. `warm_up()` compiles ask
-    and tell (twice: the state's types settle after the first tell) on made-up fitness,
-    so that a timed search excludes it."""
+class CMAES(UnitCMAES):
+    """CMA-ES (`cmaes.UnitCMAES`) in a space's box (`box`, a `gain_box`) scaled to
+    [0, 1]^P, started at its centre, or at `start` (flat log gains (P,), `start_params`:
+    a warm start from a set one has), with step `sigma` in those box units; candidates
+    are clipped to the box before evaluation. `ask(with_start=True)` puts the start
+    itself in place of the first candidate (mean injection), so that a warm-started
+    search evaluates the set it began from. Needs the optional `evosax` package."""
 
     def __init__(self, space: GainSpace, population: int, seed: int = 0,
                  sigma: float = 0.25, box=None, start=None):
-        from evosax.algorithms import CMA_ES
-
-        if not (math.isfinite(sigma) and sigma > 0):
-            raise ScenarioError(f"CMA-ES sigma = {sigma!r} is out of range: allowed a "
-                                "finite number > 0 (box units; 0.25 by default)")
         self.lo, self.hi = space_box(space, box)
         self.start = None if start is None else np.asarray(start, float)
-        self.centre = (np.full(self.lo.size, 0.5) if start is None else
-                       np.clip((np.asarray(start, float) - self.lo)
-                               / (self.hi - self.lo), 0.0, 1.0))
-        self.es = CMA_ES(population_size=population, solution=jnp.zeros(self.lo.size))
-        self.params = self.es.default_params.replace(std_init=jnp.asarray(sigma))
-        self.seed = seed
-        self.reset()
-
-    def reset(self):
-        self.key, sub = jax.random.split(jax.random.key(self.seed))
-        self.state = self.es.init(sub, jnp.asarray(self.centre, jnp.result_type(float)),
-                                  self.params)
+        centre = (None if start is None else
+                  (np.asarray(start, float) - self.lo) / (self.hi - self.lo))
+        super().__init__(self.lo.size, population, seed, sigma, centre)
 
     def ask(self, with_start: bool = False) -> np.ndarray:
         """The next generation's candidates as flat log gains (n, P); with `with_start`
         (and a start given) the first is the start, which `tell` then ranks with the
         others at its box position."""
-        self.key, sub = jax.random.split(self.key)
-        z, self._asked = self.es.ask(sub, self.state, self.params)
-        self._z = np.clip(np.asarray(z, float), 0.0, 1.0)
-        flat = self.lo + self._z * (self.hi - self.lo)
-        if with_start and self.start is not None:
-            self._z[0] = self.centre
+        inject = with_start and self.start is not None
+        z = super().ask(first=self.centre if inject else None)
+        flat = self.lo + z * (self.hi - self.lo)
+        if inject:
             flat[0] = self.start
         return flat
 
-    def tell(self, losses: np.ndarray) -> None:
-        """Updates the distribution from the candidates' losses (inf or NaN: worst), as
-        their ranks (`fitness_ranks`): CMA-ES uses only the order, and the ranks keep
-        the order of float64 losses that float32 fitness would tie."""
-        self.key, sub = jax.random.split(self.key)
-        fitness = jnp.asarray(fitness_ranks(losses))
-        self.state, _ = self.es.tell(sub, jnp.asarray(self._z, self._asked.mean.dtype),
-                                     fitness, self._asked, self.params)
-
     @property
     def mean(self) -> np.ndarray:
-        return self.lo + np.asarray(self.state.mean) * (self.hi - self.lo)
-
-    def warm_up(self) -> None:
-        for _ in range(2):
-            z = self.ask()
-            self.tell(np.linalg.norm(z - z.mean(0), axis=1))
-        jax.block_until_ready(self.state.mean)
-        self.reset()
+        return self.lo + self.unit_mean * (self.hi - self.lo)
 
 
 def cma_es(evaluate: PopulationEvaluator, budget_s: float, population: int,

@@ -90,3 +90,32 @@ def plot_calibration(res: CalibrationResult, out: str | Path) -> list[Path]:
     """FIGURES in out."""
     pareto, sens, binned = (Path(out) / name for name in FIGURES)
     return [plot_pareto(res, pareto), plot_sensitivity(res, sens), plot_binned(res, binned)]
+
+
+def plot_calibration_search(generation, agreement, narrative_error, path: str | Path,
+                            n_sets: int = 35) -> Path:
+    """A calibration search's progress: every candidate's Table 2 agreement and
+    narrative error against its generation, and the best so far of each."""
+    generation = np.asarray(generation)
+    agreement = np.asarray(agreement, float)
+    err = np.asarray(narrative_error, float)
+    gens = np.unique(generation)
+    best_agree = np.maximum.accumulate([agreement[generation == g].max() for g in gens])
+    best_err = np.minimum.accumulate([err[generation == g].min() for g in gens])
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 5.6), sharex=True,
+                                   constrained_layout=True)
+    jitter = np.random.default_rng(0).uniform(-0.25, 0.25, len(agreement))
+    ax1.scatter(generation + jitter, agreement, s=5, c="0.6", label="candidates")
+    ax1.step(gens, best_agree, where="post", c="#d95f0e", label="best so far")
+    ax1.axhline(32, ls=":", c="k", lw=0.8, label="target 32")
+    ax1.set_ylabel(f"Table 2 agreement (of {n_sets})")
+    ax1.legend(fontsize=7, loc="lower right")
+    ax2.scatter(generation + jitter, err, s=5, c="0.6")
+    ax2.step(gens, best_err, where="post", c="#2c7fb8", label="best so far")
+    ax2.axhline(0.2, ls=":", c="k", lw=0.8, label="target 0.2")
+    ax2.set_ylabel("nominal-narrative error")
+    ax2.set_xlabel("generation")
+    ax2.legend(fontsize=7, loc="upper right")
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
