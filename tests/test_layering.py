@@ -22,7 +22,8 @@ LAYERS = (
     "control", "signals", "conditions", "envelope", "step", "stages", "rollout",
     "requirements", "cost", "evaluation",
     "gains_io", "grids", "chunk_store", "progress", "batch", "sweep", "objective", "tune",
-    "search_box", "search", "descent", "nominal", "distributions", "dispersions", "montecarlo", "calibration", "calibration_analysis",
+    "search_box", "cmaes", "search", "descent", "nominal", "distributions", "dispersions", "montecarlo", "calibration", "calibration_analysis",
+    "calibration_search",
     # host side: figures and files
     "plots", "plots.style", "plots.timeseries", "plots.actuators", "plots.scene",
     "plots.capture", "plots.maps", "plots.tuning", "plots.search", "plots.montecarlo",
