@@ -10,8 +10,11 @@ the nominal case is set 8).
 
 A diagnostic, not a way to choose defaults (docs/calibration.md, "Searching the
 choices for agreement"). `--objective agreement+narrative` ranks by the disagreeing
-fraction plus the nominal-narrative error instead. It starts from the scenario's own
-choices (`--start defaults`, scored in generation 0) or the cube's centre.
+fraction plus the nominal-narrative error instead, and `--objective targets` by how far
+a combination is from meeting the three calibration targets at once (32 of 35, the
+narrative within 20 %, the worst case's pattern; 0 where all are met). It starts from
+the scenario's own choices (`--start defaults`, scored in generation 0) or the cube's
+centre.
 
 Resumable: after every generation the search state goes to OUT/checkpoint.npz and every
 candidate to OUT/history.jsonl and history.csv; a rerun with the same arguments goes on

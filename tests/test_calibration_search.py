@@ -98,6 +98,13 @@ def test_fewer_disagreements_always_rank_first():
     assert np.argmin(both) == 1  # 1/35 more disagreement, 0.1 less narrative error
     with pytest.raises(ScenarioError, match="allowed agreement"):
         cs.search_losses(agree, err, flip, 35, "narrative")
+    # "targets": 0 (plus 1 % of the tie-breaker) exactly where all three are met
+    ok = np.array([True, True, False])
+    agree, err = np.array([32, 33, 35]), np.array([0.2, 0.25, 0.0])
+    loss = cs.search_losses(agree, err, np.zeros(3), 35, "targets", ok)
+    np.testing.assert_allclose(loss, [0.0, cs.NARRATIVE_WEIGHT * 0.05, 1.0], atol=1e-12)
+    assert cs.search_losses(np.array([31]), np.array([0.1]), np.zeros(1), 35,
+                            "targets", np.array([True]))[0] == 1.0
 
 
 @needs_evosax
@@ -142,7 +149,7 @@ def fake_generation(s, unit, objective, **kw):
         narrative_error=err, narrative_errors=np.tile(err[:, None], (1, 3)),
         contact_lost=np.full((n, 2), 20.0), hold_from=np.full(n, 15.0),
         worst_case_ok=np.ones(n, bool), diverged=np.zeros(n, bool), flip=flip,
-        losses=cs.search_losses(agree, err, flip, 35, objective),
+        losses=cs.search_losses(agree, err, flip, 35, objective, np.ones(n, bool)),
         table2_passed=np.ones((n, 35), bool), wall_s=0.0)
 
 

@@ -118,6 +118,18 @@ def test_new_values_reuse_the_compiled_program(setup):
              for p, d in zip(items, (3, 0, 2))]
     rollout(gains, ics, physics=stack_physics(moved))
     assert rollout._chunk._cache_size() == n
+    # a new largest delay within the same block of the command buffer: no new program
+    moved = [replace_physics(p, delay_steps=np.int32(d)) for p, d in zip(items, (5, 0, 1))]
+    rollout(gains, ics, physics=stack_physics(moved))
+    assert rollout._chunk._cache_size() == n
+
+
+def test_the_command_buffer_grows_in_blocks():
+    from diffcapture.physics import DELAY_BUFFER_BLOCK, delay_buffer_length
+
+    assert delay_buffer_length(0) == 0
+    assert delay_buffer_length(1) == delay_buffer_length(DELAY_BUFFER_BLOCK) == DELAY_BUFFER_BLOCK
+    assert delay_buffer_length(DELAY_BUFFER_BLOCK + 1) == 2 * DELAY_BUFFER_BLOCK
 
 
 # Central differences of a smooth float64 function: truncation O(h^2 f''') and rounding

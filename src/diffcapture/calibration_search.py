@@ -28,7 +28,13 @@ from diffcapture.grids import table2_grid
 from diffcapture.requirements import REQUIREMENTS
 from diffcapture.scenario import Scenario
 
-CALIBRATION_OBJECTIVES = ("agreement", "agreement+narrative")
+CALIBRATION_OBJECTIVES = ("agreement", "agreement+narrative", "targets")
+# Issue targets of the calibration: Table 2 agreement, the nominal narrative's largest
+# relative error, and the worst case's pattern (calibration.WORST_CASE_PATTERN).
+TARGET_AGREEMENT, TARGET_NARRATIVE_ERROR = 32, 0.2
+# "targets" objective: one verdict short of 32 weighs as much as 0.1 of narrative error
+# beyond 0.2, and as much as a worst case whose pattern is not the paper's.
+NARRATIVE_WEIGHT = 10.0
 # A violated requirement's shortfall counts at most this much (its margin is a fraction
 # of the threshold): a set far over one threshold is not "further" than 2 from flipping.
 SHORTFALL_CAP = 2.0
@@ -54,19 +60,32 @@ def flip_distances(margins: dict[str, np.ndarray], passed: np.ndarray,
 
 
 def search_losses(agreement: np.ndarray, narrative_error: np.ndarray,
-                  flip: np.ndarray, n_sets: int, objective: str) -> np.ndarray:
+                  flip: np.ndarray, n_sets: int, objective: str,
+                  worst_case_ok: np.ndarray | None = None) -> np.ndarray:
     """(n,) losses, lower better. "agreement": the disagreeing verdicts, plus the
     squashed flip distance f / (1 + f) < 1 as the tie-breaker. "agreement+narrative":
     the disagreeing fraction plus the narrative error (the equal weighting of
-    `calibration_analysis.chosen_point`), with 1 % of that tie-breaker."""
+    `calibration_analysis.chosen_point`), with 1 % of that tie-breaker. "targets": how
+    far a combination is from meeting all three targets at once, the verdicts short of
+    TARGET_AGREEMENT plus NARRATIVE_WEIGHT x the narrative error beyond
+    TARGET_NARRATIVE_ERROR plus 1 if the worst case's pattern is not the paper's
+    (`worst_case_ok`), with 1 % of the tie-breaker: 0 plus a tie-breaker where all are
+    met."""
     if objective not in CALIBRATION_OBJECTIVES:
         raise ScenarioError(f"calibration search objective {objective!r}: allowed "
                             + ", ".join(CALIBRATION_OBJECTIVES))
     wrong = n_sets - np.asarray(agreement, float)
     tie = np.asarray(flip, float) / (1.0 + np.asarray(flip, float))
+    err = np.asarray(narrative_error, float)
     if objective == "agreement":
         return wrong + tie
-    return wrong / n_sets + np.asarray(narrative_error, float) + 0.01 * tie
+    if objective == "agreement+narrative":
+        return wrong / n_sets + err + 0.01 * tie
+    if worst_case_ok is None:
+        raise ScenarioError("calibration search objective 'targets' needs worst_case_ok")
+    short = np.clip(TARGET_AGREEMENT - np.asarray(agreement, float), 0.0, None)
+    beyond = NARRATIVE_WEIGHT * np.clip(err - TARGET_NARRATIVE_ERROR, 0.0, None)
+    return short + beyond + (~np.asarray(worst_case_ok, bool)) + 0.01 * tie
 
 
 @dataclass
@@ -126,7 +145,8 @@ def run_generation(s: Scenario, unit: np.ndarray, objective: str, *,
     margins = {k: np.asarray(v).reshape(n, m)[:, :n_sets] for k, v in ev.margins.items()}
     paper = table2_grid(s).paper_pass
     flip = flip_distances(margins, res.table2_passed, paper, ev.not_judged)
-    losses = search_losses(res.agreement, res.narrative_error, flip, n_sets, objective)
+    losses = search_losses(res.agreement, res.narrative_error, flip, n_sets, objective,
+                           res.worst_case_ok)
     losses = np.where(res.diverged, np.inf, losses)
     return Generation(unit=np.asarray(unit, float), design=design,
                       agreement=res.agreement, narrative_error=res.narrative_error,

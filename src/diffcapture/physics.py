@@ -60,11 +60,9 @@ CONTACT_FIELDS = tuple(f.name for f in dataclasses.fields(ContactParams))
 
 @pytree_dataclass
 class ActuatorParams:
-    """Actuator limits (0 or inf: unlimited) and first-order lag of every actuator.
-
+    """Actuator limits (0 or inf: unlimited) and first-order lag of every actuator:
     limits (nu,) in ctrl order: base force x, y (N, body frame), base torque (N m), then
-    each arm's joint torques (N m); lag (nu,) time constants (s), 0 for none.
-    """
+    each arm's joint torques (N m); lag (nu,) time constants (s), 0 for none."""
 
     limits: jax.Array
     lag: jax.Array
@@ -178,10 +176,20 @@ def _leaf(physics: Physics, name: str) -> np.ndarray:
 
 class CompileChoices(NamedTuple):
     """What of a Physics batch the compiled program depends on beyond its values: the
-    command buffer's length (the largest delay) and whether any element has measurement
-    noise (if none has, the step draws no random numbers)."""
+    command buffer's length (`delay_buffer_length`) and whether any element has
+    measurement noise (if none has, the step draws no random numbers)."""
     delay_buffer: int
     noise_on: bool
+
+
+DELAY_BUFFER_BLOCK = 8  # steps
+
+
+def delay_buffer_length(largest_delay: int) -> int:
+    """0 without a delay, else the next multiple of DELAY_BUFFER_BLOCK: the length is a
+    shape, and batches differing only in their largest delay (a calibration search's)
+    would recompile (70 s on a GPU, a batch 6 s). Each element reads its own delay."""
+    return -(-max(int(largest_delay), 0) // DELAY_BUFFER_BLOCK) * DELAY_BUFFER_BLOCK
 
 
 def check_physics(physics: Physics, bundle: ModelBundle) -> CompileChoices:
@@ -229,7 +237,7 @@ def check_physics(physics: Physics, bundle: ModelBundle) -> CompileChoices:
         raise ScenarioError("physics.hold_steps varies per element only with "
                             "controller.period_steps = 1 (the step then holds the command)")
     noise_on = check_noise(physics.noise, n_arms)
-    return CompileChoices(int(delay.max()) if delay.size else 0, noise_on)
+    return CompileChoices(delay_buffer_length(delay.max() if delay.size else 0), noise_on)
 
 
 def _is_default(physics: Physics, s: Scenario) -> bool:
