@@ -9,7 +9,7 @@ the nominal case is set 8).
         --duration 0.5 --out runs/calibration-search-smoke                   # a CPU
 
 A diagnostic, not a way to choose defaults (docs/calibration.md, "Searching the
-choices for agreement"). `--objective agreement+narrative` ranks by the disagreeing
+choices for the targets"). `--objective agreement+narrative` ranks by the disagreeing
 fraction plus the nominal-narrative error instead, and `--objective targets` by how far
 a combination is from meeting the three calibration targets at once (32 of 35, the
 narrative within 20 %, the worst case's pattern; 0 where all are met). It starts from

@@ -1,15 +1,15 @@
 """A directed search over the calibration's open modelling choices (`calibration.CHOICES`,
 inside their stated ranges) for the combination that agrees with the most Table 2
-verdicts, and optionally tells the nominal narrative best as well: CMA-ES on the
+verdicts, or that comes nearest to all three calibration targets at once: CMA-ES on the
 choices' unit cube (`cmaes.UnitCMAES`), one generation = one `run_calibration` batch.
 
 Why: a Latin hypercube of a few thousand points shows where agreement is likely, but
 it can miss a narrow region where more verdicts agree. This search asks the sharper
-question, how much agreement the model family can reach at all within the ranges. It is
+question, how close the model family can come at all within the ranges. It is
 a diagnostic, not a way to choose defaults: defaults need physical reasons
 (docs/calibration.md), and a point found by fitting the table is not one.
 
-The loss ranks combinations by the number of disagreeing verdicts first. Ties are broken
+The `agreement` loss ranks combinations by the disagreeing verdicts first. Ties are broken
 by how far the disagreeing sets are from flipping (`flip_distances`), so that the search
 sees progress before a verdict changes.
 """

@@ -35,8 +35,8 @@ class UnitCMAES:
     """evosax's CMA-ES over [0, 1]^dims, started at `centre` (default the cube's centre)
     with step `sigma` in cube units; candidates are clipped to the cube. `ask()` gives
     (population, dims) points, `tell(losses)` ranks them (`fitness_ranks`: inf or NaN
-    worst). `state_arrays()` and `load_state_arrays()` save and restore the search (the
-    distribution, the random key and the last asked generation) as numpy arrays.
+    worst). `state_arrays()` and `load_state_arrays()` save and restore the search
+    between generations (the distribution and the random key) as numpy arrays.
     `warm_up()` compiles ask and tell (twice: the state's types settle after the first
     tell) on made-up fitness, so that a timed search excludes it."""
 
