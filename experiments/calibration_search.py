@@ -36,13 +36,14 @@ import jax
 import numpy as np
 
 from diffcapture import (CALIBRATION_OBJECTIVES, CHOICES, Scenario, ScenarioError,
-                         UnitCMAES, apply_overrides, plot_calibration_search,
+                         UnitCMAES, apply_overrides, load_scenario,
+                         plot_calibration_search,
                          run_generation, scenario_design, scenario_of_design,
                          scenario_to_toml, unit_from_design, write_text_file)
 
 # Arguments that define the search: a rerun must repeat them to resume it.
 SEARCH_ARGS = ("population", "sigma", "seed", "objective", "start", "duration",
-               "max_batch", "overrides")
+               "max_batch", "scenario", "overrides")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -59,6 +60,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--start", default="defaults", choices=("defaults", "centre"))
     p.add_argument("--duration", type=float, default=None, help="s (default 60)")
     p.add_argument("--max-batch", type=int, default=None)
+    p.add_argument("--scenario", default=None, metavar="FILE",
+                   help="scenario TOML (default: the built-in one); with --start "
+                        "defaults its own choices are where the search starts, e.g. "
+                        "another search's best.toml")
     p.add_argument("--set", action="append", default=[], dest="overrides",
                    metavar="SECTION.KEY=VALUE")
     p.add_argument("--out", default="runs/calibration-search")
@@ -142,7 +147,8 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scenario = apply_overrides(Scenario(), args.overrides)
+    scenario = apply_overrides(load_scenario(args.scenario) if args.scenario else Scenario(),
+                               args.overrides)
     config = {k: getattr(args, k) for k in SEARCH_ARGS}
     centre = (unit_from_design(scenario_design(scenario))[0]
               if args.start == "defaults" else None)
