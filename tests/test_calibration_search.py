@@ -204,10 +204,17 @@ def test_the_script_refuses_bad_input_in_one_line(tmp_path, capsys):
 
 def test_one_real_generation_scores_its_batch():
     """Two combinations, 0.1 s, the hold not judged (the run is shorter than it): the
-    verdict strings, the agreement and the flip distance agree with each other."""
+    verdict strings, the agreement and the flip distance agree with each other. The
+    scenario holds its commands for 2 steps with a 1-step delay, as another search's
+    best.toml may: the design carries both, and the batch runs."""
+    import dataclasses
+
     s = Scenario()
-    unit = np.stack([cal.unit_from_design(cal.scenario_design(s))[0],
-                     np.full(DIMS, 0.5)])
+    s = s.replace(controller=dataclasses.replace(s.controller, period_steps=2,
+                                                 delay_steps=1))
+    own = cal.scenario_design(s)
+    assert own["hold_steps"][0] == 2 and own["delay_steps"][0] == 1
+    unit = np.stack([cal.unit_from_design(own)[0], np.full(DIMS, 0.5)])
     gen = cs.run_generation(s, unit, "agreement", duration=0.1, max_batch=40,
                             not_judged=("hold",))
     paper = np.asarray(table2_grid(s).paper_pass)
@@ -219,5 +226,5 @@ def test_one_real_generation_scores_its_batch():
     rows = gen.rows(0)
     assert [r["table2_agree"] for r in rows] == list(gen.agreement)
     assert all(len(r["verdicts"]) == 35 for r in rows)
-    assert rows[0]["lever_arm"] == pytest.approx(cal.scenario_design(s)["lever_arm"][0],
-                                                 rel=1e-12)
+    assert rows[0]["lever_arm"] == pytest.approx(own["lever_arm"][0], rel=1e-12)
+    assert (rows[0]["hold_steps"], rows[0]["delay_steps"]) == (2, 1)

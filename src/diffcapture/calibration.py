@@ -339,6 +339,10 @@ def run_calibration(s: Scenario, design: dict[str, np.ndarray], *,
     ics = target_states(np.tile(d, n), np.tile(v, n), np.tile(w, n))
     per_combination = design_physics(s, design)
     physics = repeat_physics(per_combination, m)
+    # Each combination's hold and delay are in its physics; the step then holds the
+    # command itself, which needs the scenario's own period to be one step.
+    s = s.replace(controller=dataclasses.replace(s.controller, period_steps=1,
+                                                 delay_steps=0))
     run = run_batch(s, gains, ics, physics=physics, duration=duration, max_batch=max_batch,
                     cache_dir=cache_dir, progress=progress, devices=devices, part=part)
     ev = evaluate(run.result, s)
