@@ -1,5 +1,5 @@
 """The directed search over the calibration's choices (calibration_search, cmaes,
-experiments/calibration_search.py).
+experiments/calibration_search.py and calibration_recheck.py).
 
 The unit-cube mapping, the flip distance and the loss are checked on constructed
 inputs; the CMA-ES checkpoint by comparing a resumed search with an uninterrupted one;
@@ -24,6 +24,7 @@ from diffcapture.errors import ScenarioError
 from diffcapture.grids import table2_grid
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+import calibration_recheck  # noqa: E402
 import calibration_search as script  # noqa: E402
 
 HAS_EVOSAX = __import__("importlib").util.find_spec("evosax") is not None
@@ -228,3 +229,28 @@ def test_one_real_generation_scores_its_batch():
     assert all(len(r["verdicts"]) == 35 for r in rows)
     assert rows[0]["lever_arm"] == pytest.approx(own["lever_arm"][0], rel=1e-12)
     assert (rows[0]["hold_steps"], rows[0]["delay_steps"]) == (2, 1)
+
+
+@needs_evosax
+def test_the_recheck_reads_a_history_and_picks_its_candidates(tmp_path, monkeypatch):
+    """Both history files of a search give the same rows; best, narrative and
+    GENERATION:CANDIDATE pick the rows they name; a bad pick is refused by name."""
+    monkeypatch.setattr(script, "run_generation", fake_generation)
+    out = tmp_path / "search"
+    script.main(["--population", "4", "--generations", "2", "--out", str(out)])
+    from_csv = calibration_recheck.read_history(out / "history.csv")
+    from_jsonl = calibration_recheck.read_history(out / "history.jsonl")
+    assert len(from_csv) == len(from_jsonl) == 8
+    for a, b in zip(from_csv, from_jsonl):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert a[k] == pytest.approx(b[k], rel=1e-15) if isinstance(b[k], float) \
+                else a[k] == b[k], k
+    best, narrative, named = calibration_recheck.pick_rows(
+        from_jsonl, ["best", "narrative", "1:2"])
+    assert best["loss"] == min(r["loss"] for r in from_jsonl)
+    assert narrative["narrative_error"] == min(r["narrative_error"] for r in from_jsonl)
+    assert (named["generation"], named["candidate"]) == (1, 2)
+    for bad in ("1-2", "9:0"):
+        with pytest.raises(ScenarioError, match="--pick"):
+            calibration_recheck.pick_rows(from_jsonl, [bad])
