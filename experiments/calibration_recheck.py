@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from diffcapture import (CHOICES, Scenario, ScenarioError, apply_overrides,
-                         run_calibration, write_text_file)
+                         run_generation, unit_from_design, write_text_file)
 
 SCORES = ("table2_agree", "narrative_error", "contact_lost_arm1_s", "contact_lost_arm2_s",
           "hold_from_s", "worst_case_as_paper", "verdicts")
@@ -87,17 +87,11 @@ def main(argv=None) -> None:
     rows = pick_rows(read_history(Path(args.history)), args.pick or ["best"])
     scenario = apply_overrides(Scenario(), args.overrides)
     design = {c.name: np.asarray([r[c.name] for r in rows]) for c in CHOICES}
-    res = run_calibration(scenario, design)
+    gen = run_generation(scenario, unit_from_design(design), "agreement", design=design)
     dev = jax.devices()[0]
     out = []
-    for i, r in enumerate(rows):
-        here = {"table2_agree": int(res.agreement[i]),
-                "narrative_error": float(res.narrative_error[i]),
-                "contact_lost_arm1_s": float(res.contact_lost[i, 0]),
-                "contact_lost_arm2_s": float(res.contact_lost[i, 1]),
-                "hold_from_s": float(res.hold_from[i]),
-                "worst_case_as_paper": bool(res.worst_case_ok[i]),
-                "verdicts": "".join("P" if p else "F" for p in res.table2_passed[i])}
+    for r, row in zip(rows, gen.rows(0)):
+        here = {k: row[k] for k in SCORES}
         out.append({"generation": r["generation"], "candidate": r["candidate"],
                     "in_history": {k: r[k] for k in SCORES}, "here": here})
         print(f"generation {r['generation']}, candidate {r['candidate']}: agreement "

@@ -36,8 +36,8 @@ import jax
 import numpy as np
 
 from diffcapture import (CALIBRATION_OBJECTIVES, CHOICES, Scenario, ScenarioError,
-                         UnitCMAES, apply_overrides, load_scenario,
-                         plot_calibration_search,
+                         TARGET_AGREEMENT, TARGET_NARRATIVE_ERROR, UnitCMAES,
+                         apply_overrides, load_scenario, plot_calibration_search,
                          run_generation, scenario_design, scenario_of_design,
                          scenario_to_toml, unit_from_design, write_text_file)
 
@@ -136,7 +136,8 @@ def write_outputs(out: Path, scenario: Scenario, rows: list[dict], config: dict,
         "candidates_with_agreement": {int(a): int(np.sum(agree == a))
                                       for a in np.unique(agree)},
         "smallest_narrative_error": float(err.min()),
-        "meets_targets": int(np.sum((agree >= 32) & (err <= 0.2) & np.asarray(
+        "meets_targets": int(np.sum((agree >= TARGET_AGREEMENT)
+                                    & (err <= TARGET_NARRATIVE_ERROR) & np.asarray(
             [r["worst_case_as_paper"] for r in rows]))),
     }
     write_text_file(out / "summary.json", json.dumps(summary, indent=1), record=False)
@@ -173,7 +174,8 @@ def main(argv=None) -> None:
         save_checkpoint(out, opt, g + 1)
         shutil.rmtree(cache, ignore_errors=True)
         b = summary["best"]
-        print(f"generation {g}: best agreement this generation {gen.agreement.max()}, "
+        print(f"generation {g}: best agreement this generation "
+              f"{gen.result.agreement.max()}, "
               f"overall {summary['best_agreement']} (loss {b['loss']:.4f}, narrative "
               f"error {b['narrative_error']:.3f}); {gen.wall_s:.1f} s", flush=True)
     if rows:

@@ -145,13 +145,16 @@ def fake_generation(s, unit, objective, **kw):
     agree = (35 - np.round(10 * np.abs(unit - 0.3).mean(1))).astype(int)
     err = np.abs(unit[:, 0] - 0.6)
     flip = np.abs(unit).sum(1)
+    res = cal.CalibrationResult(
+        design=cal.design_from_unit(unit), table2_passed=np.ones((n, 35), bool),
+        paper_pass=np.ones(35, bool), agreement=agree, contact_lost=np.full((n, 2), 20.0),
+        hold_from=np.full(n, 15.0), narrative_errors=np.tile(err[:, None], (1, 3)),
+        narrative_error=err, worst_met={}, worst_case_ok=np.ones(n, bool),
+        diverged=np.zeros(n, bool), run=None, duration=60.0)
     return cs.Generation(
-        unit=unit, design=cal.design_from_unit(unit), agreement=agree,
-        narrative_error=err, narrative_errors=np.tile(err[:, None], (1, 3)),
-        contact_lost=np.full((n, 2), 20.0), hold_from=np.full(n, 15.0),
-        worst_case_ok=np.ones(n, bool), diverged=np.zeros(n, bool), flip=flip,
+        unit=unit, result=res, flip=flip,
         losses=cs.search_losses(agree, err, flip, 35, objective, np.ones(n, bool)),
-        table2_passed=np.ones((n, 35), bool), wall_s=0.0)
+        wall_s=0.0)
 
 
 @needs_evosax
@@ -219,13 +222,14 @@ def test_one_real_generation_scores_its_batch():
     gen = cs.run_generation(s, unit, "agreement", duration=0.1, max_batch=40,
                             not_judged=("hold",))
     paper = np.asarray(table2_grid(s).paper_pass)
-    assert gen.table2_passed.shape == (2, 35)
-    np.testing.assert_array_equal(gen.agreement,
-                                  np.sum(gen.table2_passed == paper[None], 1))
+    res = gen.result
+    assert res.table2_passed.shape == (2, 35)
+    np.testing.assert_array_equal(res.agreement,
+                                  np.sum(res.table2_passed == paper[None], 1))
     assert np.all(np.isfinite(gen.losses))
-    np.testing.assert_array_equal(np.floor(gen.losses), 35 - gen.agreement)
+    np.testing.assert_array_equal(np.floor(gen.losses), 35 - res.agreement)
     rows = gen.rows(0)
-    assert [r["table2_agree"] for r in rows] == list(gen.agreement)
+    assert [r["table2_agree"] for r in rows] == list(res.agreement)
     assert all(len(r["verdicts"]) == 35 for r in rows)
     assert rows[0]["lever_arm"] == pytest.approx(own["lever_arm"][0], rel=1e-12)
     assert (rows[0]["hold_steps"], rows[0]["delay_steps"]) == (2, 1)

@@ -84,6 +84,7 @@ _PUBLIC = {
     "design_from_unit": "calibration", "unit_from_design": "calibration",
     "scenario_of_design": "calibration", "UnitCMAES": "cmaes", "fitness_ranks": "cmaes",
     "run_generation": "calibration_search", "CALIBRATION_OBJECTIVES": "calibration_search",
+    "TARGET_AGREEMENT": "calibration", "TARGET_NARRATIVE_ERROR": "calibration",
     "chosen_point": "calibration_analysis", "sensitivity": "calibration_analysis",
     "write_calibration_outputs": "reports.calibration",
     "plot_calibration": "plots.calibration",

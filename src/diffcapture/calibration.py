@@ -38,6 +38,9 @@ PAPER_HOLD_FROM_S = 20.0
 WORST_CASE = (12.5, 3.0)  # cm/s, deg/s
 WORST_CASE_PATTERN = {"contact_force": True, "distance": False, "base_motion": False,
                       "target_motion": False, "hold": False}
+# The calibration's targets: Table 2 agreement and the nominal narrative's largest
+# relative error (with the worst case's pattern, WORST_CASE_PATTERN).
+TARGET_AGREEMENT, TARGET_NARRATIVE_ERROR = 32, 0.2
 # A narrative quantity that is missing (contact never lost, requirements 1 and 4 not
 # holding at the end) counts as this relative error: as far off as a time of zero.
 MISSING_ERROR = 1.0
@@ -278,6 +281,8 @@ class CalibrationResult:
     diverged: np.ndarray  # (n,) any element of the combination diverged
     run: BatchRun | None
     duration: float
+    # The n x m elements' verdicts and margins the scores came from (None if not kept).
+    evaluation: Evaluation | None = None
 
 
 def agreement_count(passed: np.ndarray, paper_pass) -> np.ndarray:
@@ -318,7 +323,8 @@ def score(ev: Evaluation, n: int, paper_pass, i_nominal: int, i_worst: int,
         agreement=agreement_count(passed[:, :n_table], paper_pass), contact_lost=lost,
         hold_from=hold, narrative_errors=errs, narrative_error=errs.max(1),
         worst_met=worst, worst_case_ok=worst_case_matches(worst),
-        diverged=ev.diverged.reshape(n, m).any(1), run=run, duration=duration)
+        diverged=ev.diverged.reshape(n, m).any(1), run=run, duration=duration,
+        evaluation=ev)
 
 
 def run_calibration(s: Scenario, design: dict[str, np.ndarray], *,

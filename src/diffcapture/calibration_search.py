@@ -21,17 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffcapture.calibration import design_from_unit, run_calibration
+from diffcapture.calibration import (TARGET_AGREEMENT, TARGET_NARRATIVE_ERROR,
+                                     CalibrationResult, design_from_unit, run_calibration)
 from diffcapture.errors import ScenarioError
-from diffcapture.evaluation import evaluate, without_judging
-from diffcapture.grids import table2_grid
 from diffcapture.requirements import REQUIREMENTS
 from diffcapture.scenario import Scenario
 
 CALIBRATION_OBJECTIVES = ("agreement", "agreement+narrative", "targets")
-# Issue targets of the calibration: Table 2 agreement, the nominal narrative's largest
-# relative error, and the worst case's pattern (calibration.WORST_CASE_PATTERN).
-TARGET_AGREEMENT, TARGET_NARRATIVE_ERROR = 32, 0.2
 # "targets" objective: one verdict short of 32 weighs as much as 0.1 of narrative error
 # beyond 0.2, and as much as a worst case whose pattern is not the paper's.
 NARRATIVE_WEIGHT = 10.0
@@ -90,67 +86,56 @@ def search_losses(agreement: np.ndarray, narrative_error: np.ndarray,
 
 @dataclass
 class Generation:
-    """One generation's combinations (leading axis n): the design by name, the unit
-    points, the scores and the losses; `wall_s` its batch's wall time."""
+    """One generation's combinations (leading axis n): their unit points, their
+    `calibration.CalibrationResult` (`result`), flip distances and losses; `wall_s` the
+    batch's wall time."""
 
     unit: np.ndarray
-    design: dict[str, np.ndarray]
-    agreement: np.ndarray
-    narrative_error: np.ndarray
-    narrative_errors: np.ndarray
-    contact_lost: np.ndarray
-    hold_from: np.ndarray
-    worst_case_ok: np.ndarray
-    diverged: np.ndarray
+    result: CalibrationResult
     flip: np.ndarray
     losses: np.ndarray
-    table2_passed: np.ndarray
     wall_s: float
 
     def rows(self, generation: int) -> list[dict]:
         """One flat dict per combination, for history files."""
-        out = []
+        res, out = self.result, []
         for i in range(len(self.losses)):
             row = {"generation": generation, "candidate": i,
                    **{k: (int(v[i]) if v.dtype.kind == "i" else float(v[i]))
-                      for k, v in self.design.items()},
-                   "table2_agree": int(self.agreement[i]),
-                   "narrative_error": float(self.narrative_error[i]),
-                   "contact_lost_arm1_s": float(self.contact_lost[i, 0]),
-                   "contact_lost_arm2_s": float(self.contact_lost[i, 1]),
-                   "hold_from_s": float(self.hold_from[i]),
-                   "worst_case_as_paper": bool(self.worst_case_ok[i]),
-                   "diverged": bool(self.diverged[i]),
+                      for k, v in res.design.items()},
+                   "table2_agree": int(res.agreement[i]),
+                   "narrative_error": float(res.narrative_error[i]),
+                   "contact_lost_arm1_s": float(res.contact_lost[i, 0]),
+                   "contact_lost_arm2_s": float(res.contact_lost[i, 1]),
+                   "hold_from_s": float(res.hold_from[i]),
+                   "worst_case_as_paper": bool(res.worst_case_ok[i]),
+                   "diverged": bool(res.diverged[i]),
                    "flip_distance": float(self.flip[i]), "loss": float(self.losses[i]),
-                   "verdicts": "".join("P" if p else "F" for p in self.table2_passed[i])}
+                   "verdicts": "".join("P" if p else "F" for p in res.table2_passed[i])}
             row.update({f"u{j}": float(x) for j, x in enumerate(self.unit[i])})
             out.append(row)
         return out
 
 
 def run_generation(s: Scenario, unit: np.ndarray, objective: str, *,
+                   design: dict[str, np.ndarray] | None = None,
                    duration: float | None = None, max_batch: int | None = None,
                    cache_dir=None, not_judged: tuple[str, ...] = ()) -> Generation:
     """Scores the combinations at unit points (n, len(CHOICES)) on Table 2, the nominal
-    and the worst case in one batch."""
+    and the worst case in one batch. `design`: the combinations' exact values, where
+    the unit points only locate them (a recheck of a history); default
+    `design_from_unit(unit)`."""
     t0 = time.perf_counter()
-    design = design_from_unit(unit)
+    design = design_from_unit(unit) if design is None else design
     res = run_calibration(s, design, duration=duration, max_batch=max_batch,
                           cache_dir=cache_dir, not_judged=not_judged)
-    ev = evaluate(res.run.result, s)
-    if not_judged:
-        ev = without_judging(ev, tuple(not_judged))
+    ev = res.evaluation
     n, n_sets = res.table2_passed.shape
     m = len(ev.passed) // n
     margins = {k: np.asarray(v).reshape(n, m)[:, :n_sets] for k, v in ev.margins.items()}
-    paper = table2_grid(s).paper_pass
-    flip = flip_distances(margins, res.table2_passed, paper, ev.not_judged)
+    flip = flip_distances(margins, res.table2_passed, res.paper_pass, ev.not_judged)
     losses = search_losses(res.agreement, res.narrative_error, flip, n_sets, objective,
                            res.worst_case_ok)
     losses = np.where(res.diverged, np.inf, losses)
-    return Generation(unit=np.asarray(unit, float), design=design,
-                      agreement=res.agreement, narrative_error=res.narrative_error,
-                      narrative_errors=res.narrative_errors, contact_lost=res.contact_lost,
-                      hold_from=res.hold_from, worst_case_ok=res.worst_case_ok,
-                      diverged=res.diverged, flip=flip, losses=losses,
-                      table2_passed=res.table2_passed, wall_s=time.perf_counter() - t0)
+    return Generation(unit=np.asarray(unit, float), result=res, flip=flip, losses=losses,
+                      wall_s=time.perf_counter() - t0)

@@ -15,6 +15,7 @@ import numpy as np  # noqa: E402
 from diffcapture.calibration import CHOICE_NAMES, CalibrationResult  # noqa: E402
 from diffcapture.calibration_analysis import (binned_means, chosen_point,  # noqa: E402
                                               pareto_front, sensitivity)
+from diffcapture.calibration import TARGET_AGREEMENT, TARGET_NARRATIVE_ERROR  # noqa: E402
 
 
 def plot_pareto(res: CalibrationResult, path: Path) -> Path:
@@ -31,8 +32,8 @@ def plot_pareto(res: CalibrationResult, path: Path) -> Path:
             label="Pareto front")
     ax.plot(res.narrative_error[chosen], res.agreement[chosen], "*", c="k", ms=14,
             label=f"chosen ({chosen})")
-    ax.axvline(0.2, ls=":", c="k", lw=0.8)
-    ax.axhline(32, ls=":", c="k", lw=0.8)
+    ax.axvline(TARGET_NARRATIVE_ERROR, ls=":", c="k", lw=0.8)
+    ax.axhline(TARGET_AGREEMENT, ls=":", c="k", lw=0.8)
     ax.set_xlabel("nominal-narrative error (largest relative error)")
     ax.set_ylabel(f"Table 2 agreement (of {res.table2_passed.shape[1]})")
     ax.legend(fontsize=7, loc="lower left")
@@ -107,12 +108,14 @@ def plot_calibration_search(generation, agreement, narrative_error, path: str | 
     jitter = np.random.default_rng(0).uniform(-0.25, 0.25, len(agreement))
     ax1.scatter(generation + jitter, agreement, s=5, c="0.6", label="candidates")
     ax1.step(gens, best_agree, where="post", c="#d95f0e", label="best so far")
-    ax1.axhline(32, ls=":", c="k", lw=0.8, label="target 32")
+    ax1.axhline(TARGET_AGREEMENT, ls=":", c="k", lw=0.8,
+                label=f"target {TARGET_AGREEMENT}")
     ax1.set_ylabel(f"Table 2 agreement (of {n_sets})")
     ax1.legend(fontsize=7, loc="lower right")
     ax2.scatter(generation + jitter, err, s=5, c="0.6")
     ax2.step(gens, best_err, where="post", c="#2c7fb8", label="best so far")
-    ax2.axhline(0.2, ls=":", c="k", lw=0.8, label="target 0.2")
+    ax2.axhline(TARGET_NARRATIVE_ERROR, ls=":", c="k", lw=0.8,
+                label=f"target {TARGET_NARRATIVE_ERROR:g}")
     ax2.set_ylabel("nominal-narrative error")
     ax2.set_xlabel("generation")
     ax2.legend(fontsize=7, loc="upper right")

@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 
 from diffcapture.calibration import (CHOICES, CHOICE_NAMES, PAPER_CONTACT_LOST_S,
-                                     PAPER_HOLD_FROM_S, CalibrationResult,
+                                     PAPER_HOLD_FROM_S, TARGET_AGREEMENT,
+                                     TARGET_NARRATIVE_ERROR, CalibrationResult,
                                      contact_stiffness, design_base_pd, scenario_of)
 from diffcapture.calibration_analysis import chosen_point, pareto_front, sensitivity
 from diffcapture.reports.common import csv_text, device_info, json_safe, write_text
@@ -125,7 +126,8 @@ def write_calibration_outputs(res: CalibrationResult, scenario: Scenario,
         "chosen": rows[chosen],
         "pareto": [rows[i] for i in pareto_front(res.agreement, res.narrative_error)],
         "best_agreement": int(res.agreement.max()),
-        "meets_targets": int(np.sum((res.agreement >= 32) & (res.narrative_error <= 0.2)
+        "meets_targets": int(np.sum((res.agreement >= TARGET_AGREEMENT)
+                                    & (res.narrative_error <= TARGET_NARRATIVE_ERROR)
                                     & res.worst_case_ok)),
         "diverged_combinations": int(res.diverged.sum()),
     }
